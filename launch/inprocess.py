@@ -54,7 +54,7 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
         bus.subscribe(keys.all_plans(), collect)
         recorder = writer = None
         if record_path is not None:
-            from signalfree.common.recording import LogWriter
+            from signalfree.launch.recording import LogWriter
             from signalfree.launch.recorder import Recorder
 
             writer = LogWriter(record_path)

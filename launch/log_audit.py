@@ -1,7 +1,7 @@
 """``signalfree audit LOG [--json] [--strict]``: is the recorded run safe? From the log alone.
 
 The applied trajectories (each CAV's own plan messages: t and v at every grid position) go
-through :func:`signalfree.common.safety.check`, which knows nothing of the controller; this
+through :func:`signalfree.launch.analysis.safety.check`, which knows nothing of the controller; this
 module imports nothing from ``signalfree.vehicle_agent`` either. Road parameters, t_δ and the
 SOC bounds come from the log's ``params`` metadata; without it the defaults are used and a
 warning line says so.
@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _plan_findings(run, ds_m: float) -> list:
     """relax_gap, slack and fallback warnings: one per vehicle and kind, at its worst plan."""
-    from signalfree.common.safety import Finding
+    from signalfree.launch.analysis.safety import Finding
 
     out = []
     for vid, plans in run.plans.items():
@@ -84,7 +84,7 @@ def _plan_findings(run, ds_m: float) -> list:
 def audit(run) -> dict[str, Any]:
     """The audit of an open :class:`~signalfree.launch.logs.RunLog`, as a JSON-able dict."""
     from signalfree.common.params import Params
-    from signalfree.common.safety import Finding, Trajectory, Verdict, check
+    from signalfree.launch.analysis.safety import Finding, Trajectory, Verdict, check
 
     params = run.params or Params()
     road = params.road

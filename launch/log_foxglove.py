@@ -52,7 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from signalfree.common.errors import ConfigError
-from signalfree.common.prices import OCT_2022, PricePoint, price
+from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
 from signalfree.common.version import __version__
 from signalfree.launch.log_plot import DIRECTION_COLOURS, RunData, read_run, trip_costs_pence
 
@@ -95,7 +95,7 @@ SUMMARY_SCHEMA: dict[str, Any] = {
         "note": {"type": "string"}, "L_m": {"type": "number"}, "S_m": {"type": "number"},
         "ds_m": {"type": "number"}, "price_period": {"type": "string"},
         "vehicles": {"type": "array", "items": _VEHICLE_ROW},
-        "run": {"type": "object", "description": "common/summary.summarise of the run"},
+        "run": {"type": "object", "description": "launch/analysis/summary.summarise of the run"},
     },
 }
 
@@ -126,7 +126,7 @@ def _finite(value: Any) -> Any:
 
 def summary_record(run: RunData, point: PricePoint) -> dict[str, Any]:
     """The ``/summary`` message."""
-    from signalfree.common.summary import summarise
+    from signalfree.launch.analysis.summary import summarise
 
     costs = trip_costs_pence(run, point)
     rows = []

@@ -8,7 +8,7 @@ Four figures, each written as ``DIR/<name>.png`` and ``DIR/<name>.svg`` (``--for
     speed                speed profiles v(s) and v(t)
     soc                  state of charge against s, sHEVs and BEVs
     energy_cost          per vehicle: fuel [g], electric energy [kJ] and trip cost [p] at the
-                         ``--price`` period (common/cost.trip_cost)
+                         ``--price`` period (launch/analysis/cost.trip_cost)
 
 Use::
 
@@ -38,12 +38,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from signalfree.common.cost import CostModel, trip_cost
+from signalfree.launch.analysis.cost import CostModel, trip_cost
 from signalfree.common.errors import ConfigError, LogError
 from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
-from signalfree.common.prices import OCT_2022, PricePoint, price
-from signalfree.common.summary import Trip
+from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
+from signalfree.launch.analysis.summary import Trip
 
 FORMATS = ("png", "svg")
 FIGURES = ("fig2_distance_time", "speed", "soc", "energy_cost")
@@ -390,7 +390,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated file formats (default: png,svg)")
     parser.add_argument("--price", default=OCT_2022, metavar="PERIOD",
                         help=f"price period of the trip costs (default: {OCT_2022}; "
-                             "see common/data/prices.csv)")
+                             "see launch/analysis/data/prices.csv)")
     parser.add_argument("--dpi", type=int, default=150, help="PNG resolution (default: 150)")
 
 

@@ -3,7 +3,7 @@
 A log whose writer was killed has no summary or footer, and the plain mcap reader rejects
 it. This rewrites every message of every complete chunk, in log-time order, and every
 metadata record that survived into ``FIXED``, a valid indexed MCAP file with a ``recovered``
-record added (:func:`signalfree.common.recording.recover`). It prints what was kept:
+record added (:func:`signalfree.launch.recording.recover`). It prints what was kept:
 messages, topics, metadata records, complete and corrupt chunks, bytes read of the total.
 
 A log that is not truncated is rewritten all the same (same messages, same metadata, plus the
@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def command(args: argparse.Namespace) -> int:
     from signalfree.common.errors import ConfigError, LogError
-    from signalfree.common.recording import recover
+    from signalfree.launch.recording import recover
 
     src, dst = Path(args.log), Path(args.out)
     if not src.exists():

@@ -105,7 +105,7 @@ from signalfree.common.messages import (
     EventMessage,
     PlanMessage,
 )
-from signalfree.common.recording import (
+from signalfree.launch.recording import (
     META_PARAMS,
     META_SOFTWARE,
     LogReader,
@@ -630,7 +630,7 @@ def check_log(source: Any, *, tolerances: Tolerances | None = None,
     deterministic run), ``used`` (a real-time run) or ``auto`` (``used`` for a wall-clock
     log). Raises LogError for a log without scenario/params records, ConfigError for a
     vehicle id that is not in the log."""
-    from signalfree.common.run_metadata import load_run
+    from signalfree.launch.analysis.run_metadata import load_run
 
     if plans_by not in PLANS_BY:
         raise ConfigError(f"--plans-by must be one of {', '.join(PLANS_BY)}, got {plans_by!r}")

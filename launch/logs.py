@@ -51,15 +51,15 @@ from signalfree.common.errors import (
 from signalfree.common.keys import vid_of
 from signalfree.common.messages import SCHEMA_VERSION, PlanMessage, decode_message
 from signalfree.common.params import Params, RoadParams
-from signalfree.common.recording import (
+from signalfree.launch.recording import (
     META_PARAMS,
     META_SCENARIO,
     LogReader,
     metadata_values,
 )
-from signalfree.common.run_metadata import load_run
+from signalfree.launch.analysis.run_metadata import load_run
 from signalfree.common.scenario import Scenario
-from signalfree.common.summary import Trip, trips_from_plans
+from signalfree.launch.analysis.summary import Trip, trips_from_plans
 
 PLAN_SUFFIX = "plan"
 

@@ -53,7 +53,7 @@ from signalfree.common.errors import (
 )
 from signalfree.common.keys import RunKeys, check_id
 from signalfree.common.messages import STATUS_EXIT, PlanMessage, decode_message
-from signalfree.common.recording import META_PARAMS, META_SCENARIO, LogWriter
+from signalfree.launch.recording import META_PARAMS, META_SCENARIO, LogWriter
 from signalfree.common.zenoh_bus import ZenohBus
 from signalfree.common.zenoh_config import check_endpoint, client_config
 from signalfree.launch.router import SignalStop

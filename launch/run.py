@@ -13,7 +13,7 @@ fleet) deterministically and writes one MCAP log. The pieces:
    through liveliness tokens, never a sleep (agents announce themselves only once the
    coordinator's token is there, so none of them solves while the others are still starting).
 4. Agents exit after L+S; the recorder closes the log once every exit is recorded.
-5. The summary is computed from the log itself (``common/summary.py``) and printed; the exit
+5. The summary is computed from the log itself (``launch/analysis/summary.py``) and printed; the exit
    code is 0, or 1 if the safety verdict found a violation (2: bad input, 3: other failure).
 
 Deterministic mode (default): the coordinator orders CAVs by the scenario's admission times
@@ -118,7 +118,7 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     out = args.out or Path(f"signalfree-{run_id}.mcap")
     if out.exists() and not args.overwrite:
         raise ConfigError(f"{out} exists (use --overwrite or another --out)")
-    from signalfree.common.prices import price
+    from signalfree.launch.analysis.prices import price
 
     price(args.price)  # an unknown period is a ConfigError now, not after the run
     return RunConfig(scenario, params, out, run_id, args.realtime, args.price, args.timeout,
@@ -146,7 +146,7 @@ def command(args: argparse.Namespace) -> int:
         return 0
     summary, code = main(config)
     summary.pop("_stats", None)  # raw measurements for the benchmark, not for the user
-    from signalfree.common.summary import format_summary
+    from signalfree.launch.analysis.summary import format_summary
 
     if args.json:
         print(json.dumps(summary, sort_keys=True))
@@ -266,8 +266,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
     from signalfree.common.errors import SignalfreeError
     from signalfree.common.keys import RunKeys
-    from signalfree.common.prices import price
-    from signalfree.common.run_metadata import params_record, scenario_record
+    from signalfree.launch.analysis.prices import price
+    from signalfree.launch.analysis.run_metadata import params_record, scenario_record
     from signalfree.common.zenoh_bus import ZenohBus, open_router
     from signalfree.common.zenoh_config import client_config
     from signalfree.coordinator.node import CoordinatorConfig
@@ -406,7 +406,7 @@ def summarise_log(path: Path, price_point) -> dict:
 
     from signalfree.common.errors import LogError
     from signalfree.common.messages import EventMessage, MessageError, decode_message
-    from signalfree.common.summary import summarise
+    from signalfree.launch.analysis.summary import summarise
     from signalfree.launch.logs import open_log
 
     dropped: Counter = Counter()

@@ -2,7 +2,7 @@
 
 Runs :func:`signalfree.vehicle_agent.controller.run_solo` and prints what the trip measured:
 travel time, fuel, electric energy, SOC change, its cost in pence at one price period
-(``common/prices.py``, ``common/cost.py``), how tight the relaxation was, and solve statistics.
+(``launch/analysis/prices.py``, ``launch/analysis/cost.py``), how tight the relaxation was, and solve statistics.
 
 Use::
 
@@ -29,7 +29,7 @@ from typing import Any
 
 from signalfree.common.errors import ConfigError
 from signalfree.common.params import VEHICLE_TYPES, Params
-from signalfree.common.prices import OCT_2022
+from signalfree.launch.analysis.prices import OCT_2022
 
 # Keys every --json object has (tests and scripts rely on them).
 JSON_KEYS = ("vtype", "v0", "travel_time_s", "fuel_g", "elec_J", "soc_start", "soc_end",
@@ -101,8 +101,8 @@ def command(args: argparse.Namespace) -> int:
         raise ConfigError(f"solo needs {' and '.join(missing)} (or --print-config)")
     v0 = check_v0(args.v0, params)
 
-    from signalfree.common.cost import CostModel, shev_energy_per_soc_j, trip_cost
-    from signalfree.common.prices import load_prices, price
+    from signalfree.launch.analysis.cost import CostModel, shev_energy_per_soc_j, trip_cost
+    from signalfree.launch.analysis.prices import load_prices, price
 
     # Resolve the price before the (seconds-long) trip, so a bad period fails at once.
     point = price(args.price, load_prices(args.prices) if args.prices is not None else None)

@@ -44,11 +44,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
-from signalfree.common.cost import (CostModel, fleet_mean_cost, mean_cost_gap,
+from signalfree.launch.analysis.cost import (CostModel, fleet_mean_cost, mean_cost_gap,
                                     shev_bev_ratio_factor, shev_energy_per_soc_j, trip_cost)
 from signalfree.common.errors import ConfigError, SignalfreeError
 from signalfree.common.params import Params
-from signalfree.common.prices import OCT_2021, OCT_2022, Q4_2021, PricePoint, load_prices, price
+from signalfree.launch.analysis.prices import OCT_2021, OCT_2022, Q4_2021, PricePoint, load_prices, price
 from signalfree.common.version import __version__
 
 log = logging.getLogger("signalfree.study")
@@ -132,7 +132,7 @@ def make_task(fleet: str, seed: int, n: int, rate: float, base: Params, w1: floa
 def compute_run(task: RunTask) -> dict[str, Any]:
     """Run ``task`` in this process and return its cache entry (heavy imports here)."""
     from signalfree.common.scenario import generate
-    from signalfree.common.summary import summarise, trips_from_plans
+    from signalfree.launch.analysis.summary import summarise, trips_from_plans
     from signalfree.launch.inprocess import run_inprocess
 
     params = Params.from_dict(task.params)
@@ -717,7 +717,7 @@ def claims(setup: Setup, trade: Mapping[str, Any], prices: Mapping[str, Any],
                               f"({', '.join(f'{k} {n}' for k, n in conflicts.items())}); "
                               f"max ζ·v − 1 = {stats['max_relax_gap']:.1e}"),
                  "verdict": "agrees" if stats["violations"] == 0 else "differs",
-                 "note": "audited on the applied trajectories (common/safety.py)"
+                 "note": "audited on the applied trajectories (launch/analysis/safety.py)"
                          + ("; unsafe: " + "; ".join(stats["unsafe"][:3])
                             if stats["unsafe"] else "")})
     return rows
@@ -908,7 +908,7 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         f"- Other weights fixed: W2 brake {w.brake_per_kj:g} per kJ, W3 fuel {w.fuel_per_g:g} "
         f"per g, W4 SOC {w.soc_dev:g} per SOC², BEV energy {w.elec_per_kj:g} per kJ.",
         f"- Prices: {setup.prices_path}; trade-off panels {', '.join(setup.panels)}. Cost model: "
-        "`common/cost.py` defaults (`docs/costs.md`).",
+        "`launch/analysis/cost.py` defaults (`docs/costs.md`).",
         f"- Runs: {stats['runs']} ({store.cached} read from the cache, {store.computed} computed "
         f"now); {stats['cav_steps']} CAV-steps, {stats['cpu_ms_per_cav_step']:.1f} ms of CPU per "
         "CAV-step (measured in the runs themselves).",
@@ -929,7 +929,7 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         "## The paper's claims beside ours",
         "",
         "A cost gap is (cost_sHEV − cost_BEV) / cost_BEV, with the plain sHEV fuel cost and "
-        "with the SOC-corrected one (`common/cost.mean_cost_gap`). A gap agrees within "
+        "with the SOC-corrected one (`launch/analysis/cost.mean_cost_gap`). A gap agrees within "
         f"{100 * GAP_TOLERANCE:.0f} percentage points.",
         "",
         "| Claim | Paper | Measured here | Verdict | Note |",
@@ -990,7 +990,7 @@ def _discussion(setup: Setup, trade: Mapping[str, Any], prices: Mapping[str, Any
             f"- **The two gap claims cannot both hold.** For fixed runs, every cost is linear in "
             f"its own price, so (1 + gap) scales by (petrol/electricity) between periods: "
             f"×{f1:.3f} from Oct 2021 to Oct 2022 and ×{f2:.3f} from 2021 Q4 "
-            "(`common/cost.shev_bev_ratio_factor`, MODEL-NOTES). The paper's 0 % (Oct 2022) "
+            "(`launch/analysis/cost.shev_bev_ratio_factor`, MODEL-NOTES). The paper's 0 % (Oct 2022) "
             f"implies {_pct(1 / f1 - 1)} in Oct 2021, not 53 %; its 30 % (Oct 2022) implies "
             f"{_pct(1.30 / f2 - 1)} in 2021 Q4, not 83 %; and 0 % and 30 % at nearly the same "
             "operating point contradict each other. Our gaps obey these factors exactly, so at "
@@ -1072,7 +1072,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--out", type=Path, default=DEFAULT_OUT, metavar="DIR",
                         help=f"output directory: figures, JSON, report (default {DEFAULT_OUT})")
     parser.add_argument("--prices", type=Path, default=None, metavar="CSV",
-                        help="price series instead of the packaged one (common/prices.py)")
+                        help="price series instead of the packaged one (launch/analysis/prices.py)")
     parser.add_argument("--panels", default=",".join(PANELS), metavar="P,P",
                         help=f"price periods of the trade-off panels (default {','.join(PANELS)})")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from signalfree.common.params import Params
-from signalfree.common.run_metadata import params_record, scenario_record
+from signalfree.launch.analysis.run_metadata import params_record, scenario_record
 from signalfree.common.scenario import generate
 
 
@@ -49,7 +49,7 @@ def run_cli(capsys, *argv) -> tuple[int, str, str]:
 def truncated_copy(src, dst, keep=0.6, chunk_size=16 * 1024):
     """``src`` rewritten in small chunks, then cut at ``keep`` of its size: a log whose writer
     was killed, with some complete chunks whatever the recorder's wall-time flushes did."""
-    from signalfree.common.recording import LogReader, LogWriter
+    from signalfree.launch.recording import LogReader, LogWriter
 
     with LogReader(src) as r, LogWriter(dst, chunk_size=chunk_size, stamp=False,
                                         clock=lambda: 0.0) as w:

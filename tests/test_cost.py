@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from signalfree.common.cost import (
+from signalfree.launch.analysis.cost import (
     CostModel,
     FleetCost,
     TripCost,
@@ -18,7 +18,7 @@ from signalfree.common.cost import (
 )
 from signalfree.common.errors import ConfigError, UnknownKeyError
 from signalfree.common.params import ShevParams
-from signalfree.common.prices import OCT_2021, OCT_2022, Q4_2021, PricePoint, price
+from signalfree.launch.analysis.prices import OCT_2021, OCT_2022, Q4_2021, PricePoint, price
 
 M = CostModel()
 OCT22 = price(OCT_2022)

@@ -7,10 +7,10 @@ import threading
 
 from signalfree.common.keys import RunKeys
 from signalfree.common.params import Params
-from signalfree.common.recording import LogReader, LogWriter
+from signalfree.launch.recording import LogReader, LogWriter
 from signalfree.common.scenario import from_vehicles
-from signalfree.common.summary import summarise, trips_from_plans
-from signalfree.common.prices import price
+from signalfree.launch.analysis.summary import summarise, trips_from_plans
+from signalfree.launch.analysis.prices import price
 from signalfree.common.messages import decode_message, PlanMessage
 from signalfree.common.zenoh_bus import ZenohBus, open_router
 from signalfree.common.zenoh_config import client_config

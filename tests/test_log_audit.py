@@ -10,8 +10,8 @@ import pytest
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
-from signalfree.common.recording import LogWriter
-from signalfree.common.run_metadata import params_record, scenario_record
+from signalfree.launch.recording import LogWriter
+from signalfree.launch.analysis.run_metadata import params_record, scenario_record
 from signalfree.common.scenario import Scenario, VehicleSpec
 
 from conftest import run_cli as run

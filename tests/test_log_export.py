@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from signalfree.common.params import Params
-from signalfree.common.recording import LogReader, LogWriter
+from signalfree.launch.recording import LogReader, LogWriter
 
 from conftest import run_cli as run
 from conftest import truncated_copy

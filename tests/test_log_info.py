@@ -9,7 +9,7 @@ import pytest
 
 from signalfree.common.errors import ConfigError, NotALogError, SchemaVersionError
 from signalfree.common.keys import RunKeys
-from signalfree.common.recording import LogReader, LogWriter
+from signalfree.launch.recording import LogReader, LogWriter
 
 from conftest import run_cli as run
 from conftest import truncated_copy

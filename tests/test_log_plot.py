@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from signalfree.common.recording import LogWriter
+from signalfree.launch.recording import LogWriter
 
 from conftest import run_cli as run
 from conftest import truncated_copy

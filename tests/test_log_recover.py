@@ -8,7 +8,7 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from signalfree.common.recording import LogReader
+from signalfree.launch.recording import LogReader
 
 from conftest import run_cli as run
 from conftest import truncated_copy

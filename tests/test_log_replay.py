@@ -20,7 +20,7 @@ import pytest
 from signalfree.common.bus import InMemoryBus, key_expr_regex
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import PlanMessage, decode_message
-from signalfree.common.recording import LogReader, LogWriter
+from signalfree.launch.recording import LogReader, LogWriter
 from signalfree.launch import cli
 from signalfree.launch.log_replay import (
     PLANT,

@@ -7,7 +7,7 @@ from importlib import resources
 import pytest
 
 from signalfree.common.errors import ConfigError
-from signalfree.common.prices import (
+from signalfree.launch.analysis.prices import (
     COLUMNS,
     KINDS,
     OCT_2021,
@@ -24,7 +24,7 @@ HEADER = ",".join(COLUMNS)
 
 
 def test_packaged_csv_is_found_by_importlib_resources():
-    res = resources.files("signalfree.common").joinpath("data/prices.csv")
+    res = resources.files("signalfree.launch.analysis").joinpath("data/prices.csv")
     assert res.is_file()
     assert res.read_text(encoding="utf-8").splitlines()[0] == HEADER
 

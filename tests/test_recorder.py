@@ -16,7 +16,7 @@ from signalfree.common.bus import InMemoryBus
 from signalfree.common.errors import ConfigError
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import AnnounceMessage, AssignMessage, EventMessage, PlanMessage
-from signalfree.common.recording import LogReader, LogWriter, metadata_values, scenario_metadata
+from signalfree.launch.recording import LogReader, LogWriter, metadata_values, scenario_metadata
 from signalfree.common.zenoh_bus import ZenohBus, open_router
 from signalfree.common.zenoh_config import client_config
 from signalfree.launch.recorder import UNDECODABLE, Recorder, RecorderConfig

@@ -23,7 +23,7 @@ from signalfree.common.errors import (
 )
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import SCHEMA_VERSION, EventMessage, PlanMessage
-from signalfree.common.recording import (
+from signalfree.launch.recording import (
     META_RECOVERED,
     META_SOFTWARE,
     LogReader,
@@ -324,7 +324,7 @@ def test_background_flusher_needs_no_writes(log_path: Path, tmp_path: Path) -> N
 
 KILLED_WRITER = """
 import sys
-from signalfree.common.recording import LogWriter
+from signalfree.launch.recording import LogWriter
 log = LogWriter(sys.argv[1], flush_interval_s=60)
 log.add_metadata("scenario", {"name": '"killed"'})
 for i in range(50):

@@ -10,7 +10,7 @@ import pytest
 
 from signalfree.common.messages import PlanMessage, decode_message
 from signalfree.common.params import Params
-from signalfree.common.recording import LogReader
+from signalfree.launch.recording import LogReader
 from signalfree.common.scenario import generate
 from signalfree.launch.run import RunConfig, main
 

@@ -1,4 +1,4 @@
-"""The safety verdict on applied trajectories (common/safety.py), on hand-made trajectories."""
+"""The safety verdict on applied trajectories (launch/analysis/safety.py), on hand-made trajectories."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from signalfree.common.params import RoadParams
-from signalfree.common.safety import Trajectory, check
+from signalfree.launch.analysis.safety import Trajectory, check
 
 ROAD = RoadParams()  # L = 150, S = 10, ds = 2: entry k = 75, exit k = 80; t_delta = 1 s
 K = np.arange(ROAD.exit_step + 1)

@@ -214,8 +214,8 @@ def test_interp_clamps_and_says_so():
 
 def test_gap_at_time_obeys_the_price_ratio_factor():
     # fixed runs priced twice: (1 + gap) scales by shev_bev_ratio_factor exactly
-    from signalfree.common.cost import shev_bev_ratio_factor
-    from signalfree.common.prices import OCT_2021, OCT_2022, price
+    from signalfree.launch.analysis.cost import shev_bev_ratio_factor
+    from signalfree.launch.analysis.prices import OCT_2021, OCT_2022, price
 
     p21, p22 = price(OCT_2021), price(OCT_2022)
 

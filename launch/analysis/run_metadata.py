@@ -19,7 +19,7 @@ from typing import Any, Mapping
 
 from signalfree.common.errors import LogError
 from signalfree.common.params import Params
-from signalfree.common.recording import metadata_values, scenario_metadata
+from signalfree.launch.recording import metadata_values, scenario_metadata
 from signalfree.common.scenario import Scenario
 from signalfree.common.version import __version__
 

@@ -8,7 +8,7 @@ something the paper's model promises does not hold), each a list of :class:`Find
 
 Use::
 
-    from signalfree.common.safety import Trajectory, check
+    from signalfree.launch.analysis.safety import Trajectory, check
     trajs = [Trajectory(vid, order, direction, vtype, k, t_s, v_mps, soc), ...]
     verdict = check(trajs, params.road, soc_bounds={"shev": (0.4, 0.8), "bev": (0.1, 0.95)})
     verdict.ok                       # no violation

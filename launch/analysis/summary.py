@@ -18,11 +18,11 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from signalfree.common.cost import CostModel, fleet_mean_cost, shev_energy_per_soc_j, trip_cost
+from signalfree.launch.analysis.cost import CostModel, fleet_mean_cost, shev_energy_per_soc_j, trip_cost
 from signalfree.common.messages import STATUS_EXIT, PlanMessage
 from signalfree.common.params import Params
-from signalfree.common.prices import PricePoint
-from signalfree.common.safety import Trajectory, check
+from signalfree.launch.analysis.prices import PricePoint
+from signalfree.launch.analysis.safety import Trajectory, check
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """UK petrol and electricity prices used to turn a trip's consumption into pence.
 
-The series ships as ``common/data/prices.csv`` (package data of ``signalfree.common``), one row
+The series ships as ``launch/analysis/data/prices.csv`` (package data of ``signalfree.launch.analysis``), one row
 per period with its provenance in the ``source`` column and its ``kind``:
 
 - ``paper``: printed in Tang et al. (IFAC 2023): Oct 2021 and Oct 2022;
@@ -12,7 +12,7 @@ per period with its provenance in the ``source`` column and its ``kind``:
 
 Use::
 
-    from signalfree.common.prices import OCT_2021, OCT_2022, load_prices, price
+    from signalfree.launch.analysis.prices import OCT_2021, OCT_2022, load_prices, price
     for p in load_prices():                  # the packaged series, in file order
         print(p.period, p.petrol_p_per_l, p.electricity_gbp_per_mwh, p.kind)
     oct22 = price(OCT_2022)                  # one PricePoint
@@ -45,7 +45,7 @@ PAPER_PERIODS = (OCT_2021, OCT_2022)
 KINDS = ("paper", "derived", "approximation")
 COLUMNS = ("period", "label", "petrol_p_per_l", "electricity_gbp_per_mwh", "kind", "source")
 
-_PACKAGE = "signalfree.common"
+_PACKAGE = "signalfree.launch.analysis"
 _RESOURCE = "data/prices.csv"
 
 
@@ -54,7 +54,7 @@ class PricePoint:
     """The prices of one period, with where they come from.
 
     A price is ``None`` where the series has no defensible figure for that period; pricing a
-    vehicle that needs it raises :class:`ConfigError` (see :mod:`signalfree.common.cost`).
+    vehicle that needs it raises :class:`ConfigError` (see :mod:`signalfree.launch.analysis.cost`).
     """
 
     period: str  # "2021-10", "2021-Q4", ...

@@ -2,8 +2,8 @@
 
 Use::
 
-    from signalfree.common.cost import CostModel, trip_cost, fleet_mean_cost, mean_cost_gap
-    from signalfree.common.prices import OCT_2022, price
+    from signalfree.launch.analysis.cost import CostModel, trip_cost, fleet_mean_cost, mean_cost_gap
+    from signalfree.launch.analysis.prices import OCT_2022, price
 
     model = CostModel()                                    # documented defaults (docs/costs.md)
     c = trip_cost("shev", fuel_g=8.2, elec_J=0.0, soc_start=0.60, soc_end=0.59,
@@ -45,7 +45,7 @@ from typing import Any, Iterable, Mapping
 
 from signalfree.common.errors import ConfigError
 from signalfree.common.params import VEHICLE_TYPES, ShevParams, from_mapping
-from signalfree.common.prices import PricePoint
+from signalfree.launch.analysis.prices import PricePoint
 
 J_PER_MWH = 3.6e9
 PENCE_PER_GBP = 100.0
