@@ -9,6 +9,10 @@ Use::
     keys.plan("v03")        # 'sf/r1a2b3/cav/v03/plan'
     keys.all_plans()        # 'sf/r1a2b3/cav/*/plan'
     keys.everything()       # 'sf/r1a2b3/**'  (what the recorder subscribes to)
+    parse_key('sf/r1a2b3/cav/v03/plan')   # ParsedKey(run_id='r1a2b3', vid='v03', kind='plan')
+
+Parsing a key (which run, which vehicle, which kind of topic) is :func:`parse_key`'s job, here
+and nowhere else.
 """
 
 from __future__ import annotations
@@ -94,10 +98,37 @@ class RunKeys:
         return key[len(p):] if key.startswith(p) else key
 
 
-def vid_of(key: str) -> str | None:
-    """The vehicle id in a ``.../cav/<vid>/...`` key, else None."""
+@dataclass(frozen=True)
+class ParsedKey:
+    """What a key expression of a run says: the run, the vehicle (if any), the kind of topic.
+
+    ``kind`` is one of :data:`CAV_KINDS` for ``sf/<run>/cav/<vid>/<kind>``, ``"event"`` or
+    ``"coordinator_alive"`` for ``sf/<run>/coord/...``, ``"recorder_alive"``, or ``None`` for
+    a key of the run that is none of these.
+    """
+
+    run_id: str
+    vid: str | None
+    kind: str | None
+
+
+CAV_KINDS = ("announce", "plan", "alive", "assign", "relay")
+_NODE_KINDS = {("coord", "event"): "event", ("coord", "alive"): "coordinator_alive",
+               ("recorder", "alive"): "recorder_alive"}
+
+
+def parse_key(key: str) -> ParsedKey | None:
+    """Parse a signalfree key (``sf/<run>/...``); None when it is not one."""
     parts = key.split("/")
-    for i, part in enumerate(parts[:-1]):
-        if part == "cav":
-            return parts[i + 1]
-    return None
+    if len(parts) < 3 or parts[0] != ROOT or not parts[1]:
+        return None
+    run_id, rest = parts[1], parts[2:]
+    if len(rest) == 3 and rest[0] == "cav" and rest[1]:
+        return ParsedKey(run_id, rest[1], rest[2] if rest[2] in CAV_KINDS else None)
+    return ParsedKey(run_id, None, _NODE_KINDS.get(tuple(rest)) if len(rest) == 2 else None)
+
+
+def vid_of(key: str) -> str | None:
+    """The vehicle id in a ``sf/<run>/cav/<vid>/<kind>`` key, else None."""
+    parsed = parse_key(key)
+    return None if parsed is None else parsed.vid

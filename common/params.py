@@ -259,6 +259,26 @@ class SolverSettings:
 
 
 @dataclass(frozen=True)
+class Tolerances:
+    """How far a recorded run may miss a rule before its assessment reports a finding.
+
+    Used after the fact only (``launch/analysis/assessment.py``); recorded with the other
+    groups, so a log is judged by the tolerances it was run with. The time-bound slack a plan
+    may carry is the solver's own ``solver.slack_tol_s``.
+    """
+
+    time_s: float = 1e-6  # [s] on every time comparison of the safety rules
+    speed_mps: float = 1e-6  # [m/s] on the speed bounds
+    exit_speed_rel: float = 1e-3  # [1] |v(L+S) − v̄| up to this fraction of v̄
+    step_time_rel: float = 1e-3  # [1] |Δt − 2Δs/(v_k + v_k+1)| up to this fraction of it
+    soc: float = 1e-6  # [1] on the SOC bounds
+    relax_gap: float = 1e-3  # [1] ζ·v − 1 of a plan: above it the relaxation is not tight
+
+    def __post_init__(self) -> None:
+        _positive("tolerances", **dataclasses.asdict(self))
+
+
+@dataclass(frozen=True)
 class Params:
     """Every model parameter, weight and solver setting of a run."""
 
@@ -269,6 +289,7 @@ class Params:
     bev: BevParams = field(default_factory=BevParams)
     weights: Weights = field(default_factory=Weights)
     solver: SolverSettings = field(default_factory=SolverSettings)
+    tolerances: Tolerances = field(default_factory=Tolerances)
 
     def __post_init__(self) -> None:
         if self.road.v_min_mps > self.road.v_exit_mps:

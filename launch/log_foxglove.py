@@ -79,7 +79,9 @@ _VEHICLE_ROW = {
         "vid": {"type": "string"}, "vtype": {"type": "string"},
         "direction": {"type": "string"}, "order": {"type": "integer"},
         "complete": {"type": "boolean"}, "t_entry_s": {"type": "number"},
-        "t_exit_s": {"type": "number"}, "travel_time_s": {"type": "number"},
+        "t_exit_s": {"type": "number"},
+        "travel_time_s": {"type": ["number", "null"]},
+        "entry_delay_s": {"type": ["number", "null"]},
         "fuel_g": {"type": "number"}, "elec_kJ": {"type": "number"},
         "soc_start": {"type": ["number", "null"]}, "soc_end": {"type": ["number", "null"]},
         "cost_pence": {"type": "number"}, "cost_soc_corrected_pence": {"type": "number"},
@@ -125,18 +127,22 @@ def _finite(value: Any) -> Any:
 
 
 def summary_record(run: RunData, point: PricePoint) -> dict[str, Any]:
-    """The ``/summary`` message."""
+    """The ``/summary`` message: per CAV its times, energy and cost, and the run summary,
+    all from the run's assessment (the verdict ``audit`` gives)."""
     from signalfree.launch.analysis.summary import summarise
 
+    assessment = run.assessment(point)
     costs = trip_costs_pence(run, point)
     rows = []
     for trip in run.by_order():
+        tt = assessment.travel.get(trip.vid)
         rows.append({
             "vid": trip.vid, "vtype": trip.vtype, "direction": trip.direction,
             "order": trip.order, "complete": trip.complete,
             "t_entry_s": float(trip.t_s[0]), "t_exit_s": float(trip.t_s[-1]),
-            "travel_time_s": trip.travel_time_s, "fuel_g": trip.fuel_g,
-            "elec_kJ": trip.elec_J / 1e3,
+            "travel_time_s": None if tt is None else tt.total_s,
+            "entry_delay_s": None if tt is None else tt.entry_delay_s,
+            "fuel_g": trip.fuel_g, "elec_kJ": trip.elec_J / 1e3,
             "soc_start": None if trip.soc is None else float(trip.soc[0]),
             "soc_end": None if trip.soc is None else float(trip.soc[-1]),
             "cost_pence": costs[trip.vid]["pence"],
@@ -147,12 +153,23 @@ def summary_record(run: RunData, point: PricePoint) -> dict[str, Any]:
         "truncated": run.truncated, "note": run.note(), "L_m": road.control_zone_m,
         "S_m": road.merging_zone_m, "ds_m": road.ds_m, "price_period": point.period,
         "vehicles": rows,
-        "run": summarise(run.trips, run.params, price=point, scenario=run.scenario)})
+        "run": summarise(assessment, log_truncated=run.truncated)})
+
+
+def _finite_samples(trip):
+    """Which samples of a trip have a finite time and speed (a numpy bool array)."""
+    import numpy as np
+
+    return np.isfinite(trip.t_s) & np.isfinite(trip.v_mps)
 
 
 def _frame_times_ns(run: RunData, rate_hz: float) -> list[int]:
-    start = min(float(t.t_s[0]) for t in run.trips.values())
-    end = max(float(t.t_s[-1]) for t in run.trips.values())
+    times_s = [t.t_s[_finite_samples(t)] for t in run.trips.values()]
+    times_s = [t for t in times_s if t.size]
+    if not times_s:
+        return [0]
+    start = min(float(t[0]) for t in times_s)
+    end = max(float(t[-1]) for t in times_s)
     step = 1.0 / rate_hz
     n = int(math.floor((end - start) / step + 1e-9)) + 1
     times = [start + i * step for i in range(n)]
@@ -209,10 +226,15 @@ def write_view(run: RunData, out: str | os.PathLike[str], *, rate_hz: float = DE
             channel = foxglove.Channel(state_topic(vid), schema=scene.STATE_SCHEMA,
                                        context=context)
             for msg in plans:
+                if not (math.isfinite(msg.t) and math.isfinite(msg.v)):
+                    continue  # a non-finite sample has no place in time (the audit reports it)
                 add(_ns(msg.t), channel, _finite(scene.state_record(msg, road)))
                 states += 1
-        trips = run.by_order()
-        tracks = {t.vid: (t.t_s, t.k * road.ds_m, t.v_mps) for t in trips}
+        trips = [t for t in run.by_order() if _finite_samples(t).any()]
+        tracks = {}
+        for t in trips:
+            ok = _finite_samples(t)
+            tracks[t.vid] = (t.t_s[ok], t.k[ok] * road.ds_m, t.v_mps[ok])
         frames = _frame_times_ns(run, rate_hz)
         for t_ns in frames:
             tau = t_ns / 1e9

@@ -62,6 +62,7 @@ def info(run) -> dict[str, Any]:
                 "n_vehicles": None if sc is None else len(sc.vehicles),
                 "from_log": run.params is not None}
     specs = {} if run.scenario is None else {v.vid: v for v in run.scenario.vehicles}
+    assessment = run.assessment()
     vehicles = []
     for vid, trip in run.trips.items():
         if trip.k[0] == 0:
@@ -72,7 +73,8 @@ def info(run) -> dict[str, Any]:
             admit, source = None, None
         vehicles.append({"vid": vid, "vtype": trip.vtype, "direction": trip.direction,
                          "order": trip.order, "admit_s": admit, "admit_from": source,
-                         "travel_time_s": trip.travel_time_s if trip.complete else None,
+                         "travel_time_s": (assessment.travel[vid].total_s
+                                           if vid in assessment.travel else None),
                          "complete": trip.complete, "plans": len(run.plans[vid]),
                          "last_k": int(trip.k[-1])})
     for vid, spec in specs.items():  # in the scenario, but not one plan in the log
@@ -102,6 +104,8 @@ def info(run) -> dict[str, Any]:
         "software": {"version": software["version"],
                      "schema_version": software["schema_version"]},
         "recovered": md.get("recovered"),
+        "verdict": {"ok": assessment.ok, "violations": len(assessment.verdict.violations),
+                    "warnings": len(assessment.verdict.warnings)},
         "metadata_records": sorted(md),
     }
 
@@ -147,6 +151,9 @@ def format_info(d: dict[str, Any]) -> str:
         f"Start:         {_stamp(d['start_s'], base)}",
         f"End:           {_stamp(d['end_s'], base)}",
         f"Messages:      {d['messages']}",
+        f"Verdict:       {'SAFE' if d['verdict']['ok'] else 'UNSAFE'} "
+        f"({d['verdict']['violations']} violation(s), {d['verdict']['warnings']} warning(s);"
+        " `signalfree audit` lists them)",
     ]
     sw = d["software"]
     lines.append(f"Software:      signalfree {sw['version'] or '?'} "

@@ -8,7 +8,7 @@ Four figures, each written as ``DIR/<name>.png`` and ``DIR/<name>.svg`` (``--for
     speed                speed profiles v(s) and v(t)
     soc                  state of charge against s, sHEVs and BEVs
     energy_cost          per vehicle: fuel [g], electric energy [kJ] and trip cost [p] at the
-                         ``--price`` period (launch/analysis/cost.trip_cost)
+                         ``--price`` period (the run's assessment, launch/analysis/assessment.py)
 
 Use::
 
@@ -38,12 +38,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from signalfree.launch.analysis.cost import CostModel, trip_cost
+from signalfree.launch.analysis.assessment import Assessment, assess
 from signalfree.common.errors import ConfigError, LogError
 from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
 from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
-from signalfree.launch.analysis.summary import Trip
+from signalfree.launch.analysis.trips import Trip
 
 FORMATS = ("png", "svg")
 FIGURES = ("fig2_distance_time", "speed", "soc", "energy_cost")
@@ -68,6 +68,14 @@ class RunData:
     params: Params  # from the log's params record, else the defaults (params_from_log False)
     params_from_log: bool
     truncated: bool
+    undecodable: int = 0  # plan payloads the reader skipped
+    duplicates: int = 0  # repeated (vid, k) plans the reader skipped
+
+    def assessment(self, point: PricePoint | None = None) -> Assessment:
+        """The run's assessment (``launch/analysis/assessment.py``), costs at ``point``."""
+        return assess(self.plans, self.params, scenario=self.scenario,
+                      price=point or price(OCT_2022), undecodable=self.undecodable,
+                      duplicate_plans=self.duplicates)
 
     @property
     def incomplete(self) -> list[str]:
@@ -88,6 +96,10 @@ class RunData:
                          f"message ({', '.join(shown)})")
         if not self.params_from_log:
             parts.append("no params record: default parameters assumed")
+        verdict = self.assessment().verdict
+        if not verdict.ok:
+            parts.append(f"the run is UNSAFE: {len(verdict.violations)} violation(s) "
+                         "(signalfree audit lists them)")
         return "; ".join(parts)
 
 
@@ -108,7 +120,8 @@ def read_run(path: str | os.PathLike[str]) -> RunData:
                        plans={v: list(p) for v, p in sorted(run.plans.items())},
                        trips=dict(run.trips), scenario=run.scenario,
                        params=run.params or Params(), params_from_log=run.params is not None,
-                       truncated=run.truncated)
+                       truncated=run.truncated, undecodable=run.undecodable,
+                       duplicates=run.duplicates)
 
 
 def positions_m(trip: Trip, params: Params) -> Any:
@@ -116,17 +129,15 @@ def positions_m(trip: Trip, params: Params) -> Any:
     return trip.k * params.road.ds_m
 
 
-def trip_costs_pence(run: RunData, point: PricePoint,
-                     model: CostModel | None = None) -> dict[str, dict[str, float]]:
-    """Per vid: ``pence`` (fuel + electricity) and ``pence_soc_corrected`` at ``point``."""
-    model = model or CostModel()
-    out = {}
-    for vid, trip in run.trips.items():
-        soc0 = None if trip.soc is None else float(trip.soc[0])
-        soc1 = None if trip.soc is None else float(trip.soc[-1])
-        c = trip_cost(trip.vtype, trip.fuel_g, trip.elec_J, soc0, soc1, point, model)
-        out[vid] = {"pence": c.pence_total, "pence_soc_corrected": c.pence_total_soc_corrected}
-    return out
+def trip_costs_pence(run: RunData, point: PricePoint) -> dict[str, dict[str, float]]:
+    """Per vid: ``pence`` (fuel + electricity) and ``pence_soc_corrected`` at ``point``, the
+    assessment's costs (NaN for a trip that cannot be priced)."""
+    costs = run.assessment(point).costs
+    nan = float("nan")
+    return {vid: {"pence": costs[vid].pence_total if vid in costs else nan,
+                  "pence_soc_corrected":
+                      costs[vid].pence_total_soc_corrected if vid in costs else nan}
+            for vid in run.trips}
 
 
 # -- figures -------------------------------------------------------------------------------

@@ -1,28 +1,31 @@
-"""Opening a run log for the log commands (``info``, ``export``, ``audit``, ``replay``, ...).
+"""The Python API over a run log: ``open_log``, for the log commands and for notebooks.
 
-One function, :func:`open_log`, reads a signalfree MCAP log (complete or truncated) once and
-gives a :class:`RunLog`: the reader, every CAV's plan messages, its trips and the scenario and
-parameters the run was made with. Commands raise nothing of their own for bad input: the
-errors below reach ``cli.main``, which prints ``Type: message`` and exits 2.
+:func:`open_log` reads a signalfree MCAP log (complete or truncated) once and gives a
+:class:`RunLog`: every CAV's plan messages and applied trip, the run's events, the scenario
+and parameters it was made with, and its assessment (the verdict, travel times and costs that
+every command reports). Bad input raises a :class:`~signalfree.common.errors.SignalfreeError`
+(the CLI prints it as one line and exits 2).
 
 Use::
 
-    from signalfree.launch.logs import open_log
+    from signalfree.launch import open_log
 
-    with open_log("run.mcap") as run:
-        run.truncated               # True: no valid footer; only the complete chunks are here
-        run.reader                  # the open common.recording.LogReader (messages(), topics())
-        run.plans["v03"]            # [PlanMessage, ...] of v03's own plan topic, sorted by k
-        run.trips["v03"]            # common.summary.Trip; the dict is in crossing order
-        run.scenario, run.params    # Scenario and Params from the log's metadata, or None
-        run.road                    # params.road, or the defaults when the log has no params
-        run.undecodable             # plan-topic payloads that did not decode (skipped)
-        run.duplicates              # repeated (vid, k) plans (the first one is kept)
-        run.metadata_note           # why scenario/params are None ("" when they are there)
-        run.start_ns, run.end_ns    # first and last log_time [ns] (None for an empty log)
-        run.plan_topics["v03"]      # 'sf/<run_id>/cav/v03/plan': the topic its plans came on
-        run.software()              # {"version": ..., "schema_version": ...} of the writer
-        run.path                    # the Path opened
+    with open_log("run.mcap") as log:
+        log.scenario, log.params        # Scenario and Params from the log's metadata, or None
+        log.trips["v03"]                # analysis.trips.Trip (applied t, v, SOC per step)
+        log.plans["v03"]                # [PlanMessage, ...] of v03's own plan topic, by k
+        log.events                      # [EventMessage, ...] in log order
+        a = log.assessment()            # analysis.assessment.Assessment (default price)
+        a.ok, a.verdict.violations, a.mean_travel_time_s, a.travel["v03"].entry_delay_s
+        df = log.to_pandas()            # one row per CAV and step (needs pandas)
+
+More: ``log.truncated`` (no valid footer: only the complete chunks were read),
+``log.reader`` (the open ``launch/recording.LogReader``: ``messages()``, ``topics()``),
+``log.road`` (params.road, or the defaults), ``log.undecodable`` / ``log.duplicates``
+(plan-topic payloads skipped: undecodable, or a repeated (vid, k), of which the first is
+kept), ``log.metadata_note`` (why scenario/params are None), ``log.start_ns`` /
+``log.end_ns``, ``log.plan_topics``, ``log.software()``, ``log.dropped_counts()`` (dropped
+messages by reason, from the events), ``log.path``.
 
 Errors: a missing or unreadable file is a ``ConfigError``; a file that is not MCAP a
 ``NotALogError``; a log, or a plan message, of a newer message schema a
@@ -31,7 +34,7 @@ Errors: a missing or unreadable file is a ``ConfigError``; a file that is not MC
 Plans are taken from the topics ``.../cav/<vid>/plan`` only (relayed copies on
 ``.../cav/<vid>/relay`` are not counted again), and the vid is the topic's. A payload there
 that does not decode, is not a plan, or names another vid is skipped and counted in
-``undecodable``.
+``undecodable``. Topics are parsed by ``common/keys.parse_key``.
 """
 
 from __future__ import annotations
@@ -48,28 +51,32 @@ from signalfree.common.errors import (
     MessageError,
     SchemaVersionError,
 )
-from signalfree.common.keys import vid_of
-from signalfree.common.messages import SCHEMA_VERSION, PlanMessage, decode_message
+from collections import Counter
+
+from signalfree.common.keys import parse_key
+from signalfree.common.messages import SCHEMA_VERSION, EventMessage, PlanMessage, decode_message
 from signalfree.common.params import Params, RoadParams
+from signalfree.common.scenario import Scenario
+from signalfree.launch.analysis.assessment import Assessment, assess
+from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
+from signalfree.launch.analysis.run_metadata import load_run
+from signalfree.launch.analysis.trips import Trip
 from signalfree.launch.recording import (
     META_PARAMS,
     META_SCENARIO,
     LogReader,
     metadata_values,
 )
-from signalfree.launch.analysis.run_metadata import load_run
-from signalfree.common.scenario import Scenario
-from signalfree.launch.analysis.summary import Trip, trips_from_plans
 
-PLAN_SUFFIX = "plan"
+# one row per CAV and recorded step: the columns of RunLog.to_pandas()
+FRAME_COLUMNS = ("vid", "vtype", "direction", "order", "k", "s_m", "t_s", "v_mps", "soc",
+                 "fuel_g", "elec_J", "status", "solve_ms", "relax_gap", "slack_s")
 
 
 def plan_vid(topic: str) -> str | None:
-    """The vid of a CAV's own plan topic ``.../cav/<vid>/plan``, else None."""
-    parts = topic.split("/")
-    if len(parts) >= 3 and parts[-1] == PLAN_SUFFIX and parts[-3] == "cav":
-        return vid_of(topic)
-    return None
+    """The vid of a CAV's own plan topic ``sf/<run>/cav/<vid>/plan``, else None."""
+    parsed = parse_key(topic)
+    return parsed.vid if parsed is not None and parsed.kind == "plan" else None
 
 
 @dataclass
@@ -87,6 +94,8 @@ class RunLog:
     start_ns: int | None = None
     end_ns: int | None = None
     plan_topics: dict[str, str] = field(default_factory=dict)  # vid -> topic
+    events: list[EventMessage] = field(default_factory=list)  # every decodable event, in order
+    undecodable_events: int = 0  # event-topic payloads that did not decode (skipped)
 
     @property
     def truncated(self) -> bool:
@@ -99,14 +108,57 @@ class RunLog:
 
     @cached_property
     def trips(self) -> dict[str, Trip]:
-        """vid -> Trip, in crossing order (then vid)."""
-        trips = trips_from_plans(self.plans)
-        return dict(sorted(trips.items(), key=lambda kv: (kv[1].order, kv[0])))
+        """vid -> Trip, in crossing order (then vid): the assessment's."""
+        return dict(self.assessment().trips)
+
+    def assessment(self, price_point: PricePoint | None = None) -> Assessment:
+        """The run's assessment (``analysis/assessment.py``), its costs at ``price_point``
+        (default: Oct 2022, the paper's). Judged with the log's params, else the defaults."""
+        point = price_point or price(OCT_2022)
+        cached = self._assessments.get(point.period)
+        if cached is None or cached.price != point:
+            cached = assess(self.plans, self.params or Params(), scenario=self.scenario,
+                            price=point, undecodable=self.undecodable,
+                            duplicate_plans=self.duplicates)
+            self._assessments[point.period] = cached
+        return cached
+
+    def dropped_counts(self) -> dict[str, int]:
+        """Messages the nodes dropped, by reason (their ``dropped`` events), plus the log's
+        own undecodable payloads as ``undecodable_in_log``."""
+        counts: Counter = Counter()
+        for ev in self.events:
+            if ev.event == "dropped":
+                counts[str(ev.detail.get("reason", "dropped"))] += 1
+        counts["undecodable_in_log"] += self.undecodable + self.undecodable_events
+        return {k: v for k, v in sorted(counts.items()) if v}
+
+    def to_pandas(self):
+        """The applied trajectories as a ``pandas.DataFrame``, one row per CAV and step.
+
+        Columns: :data:`FRAME_COLUMNS` (``s_m`` = k·Δs; ``soc`` NaN without a battery;
+        ``fuel_g``/``elec_J`` consumed up to that step). Needs the ``pandas`` extra
+        (``pip install 'signalfree[pandas]'``)."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ConfigError("to_pandas() needs pandas: pip install 'signalfree[pandas]'") \
+                from None
+        ds = self.road.ds_m
+        rows = []
+        for vid in self.trips:
+            for m in self.plans[vid]:
+                rows.append((vid, m.vtype, m.direction, m.order, m.k, m.k * ds, m.t, m.v,
+                             float("nan") if m.soc is None else m.soc, m.fuel_g, m.elec_J,
+                             m.status, m.solve_ms, m.relax_gap, m.slack_s))
+        return pd.DataFrame.from_records(rows, columns=list(FRAME_COLUMNS))
 
     def software(self) -> dict[str, Any]:
         """``version`` and ``schema_version`` of the software that wrote the log (or None)."""
         rec = self.reader.metadata().get("signalfree", {})
         return {"version": rec.get("version"), "schema_version": self.reader.schema_version()}
+
+    _assessments: dict[str, Assessment] = field(default_factory=dict, repr=False)
 
     def close(self) -> None:
         self.reader.close()
@@ -164,7 +216,18 @@ def open_log(path: str | os.PathLike[str]) -> RunLog:
             if run.start_ns is None:
                 run.start_ns = rec.log_time_ns
             run.end_ns = rec.log_time_ns  # messages() is in log-time order
-            vid = plan_vid(rec.topic)
+            parsed = parse_key(rec.topic)
+            if parsed is not None and parsed.kind == "event":
+                try:
+                    ev = decode_message(rec.payload)
+                except (MessageError, SchemaVersionError):
+                    ev = None
+                if isinstance(ev, EventMessage):
+                    run.events.append(ev)
+                else:
+                    run.undecodable_events += 1
+                continue
+            vid = parsed.vid if parsed is not None and parsed.kind == "plan" else None
             if vid is None:
                 continue
             run.plan_topics.setdefault(vid, rec.topic)

@@ -13,7 +13,8 @@ fleet) deterministically and writes one MCAP log. The pieces:
    through liveliness tokens, never a sleep (agents announce themselves only once the
    coordinator's token is there, so none of them solves while the others are still starting).
 4. Agents exit after L+S; the recorder closes the log once every exit is recorded.
-5. The summary is computed from the log itself (``launch/analysis/summary.py``) and printed; the exit
+5. The summary is computed from the log itself (``launch/analysis/summary.py``, on the log's
+   assessment) and printed; the exit
    code is 0, or 1 if the safety verdict found a violation (2: bad input, 3: other failure).
 
 Deterministic mode (default): the coordinator orders CAVs by the scenario's admission times
@@ -400,40 +401,17 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
 
 def summarise_log(path: Path, price_point) -> dict:
-    """The run summary from a log alone: its plans and metadata (``launch/logs.open_log``)
-    and its events (dropped messages, entry holds)."""
-    from collections import Counter
-
+    """The run summary from the log alone (``launch/logs.open_log``): its assessment (the
+    same verdict ``audit`` gives) and the dropped-message counts of its events."""
     from signalfree.common.errors import LogError
-    from signalfree.common.messages import EventMessage, MessageError, decode_message
     from signalfree.launch.analysis.summary import summarise
     from signalfree.launch.logs import open_log
 
-    dropped: Counter = Counter()
-    holds: dict[str, float] = {}
     with open_log(path) as run:
         if run.scenario is None or run.params is None:
             raise LogError(f"{path}: {run.metadata_note}")
-        dropped["undecodable_in_log"] = run.undecodable
-        for rec in run.reader.messages():
-            if not rec.topic.endswith("/event"):
-                continue
-            try:
-                msg = decode_message(rec.payload)
-            except MessageError:
-                dropped["undecodable_in_log"] += 1
-                continue
-            if not isinstance(msg, EventMessage):
-                continue
-            if msg.event == "dropped":
-                dropped[str(msg.detail.get("reason", "dropped"))] += 1
-            elif msg.event == "entry_delayed":
-                holds[msg.vid] = float(msg.detail.get("hold_s", 0.0))
-        summary = summarise(run.trips, run.params, price=price_point, scenario=run.scenario,
-                            dropped=Counter({k: v for k, v in dropped.items() if v}),
-                            entry_holds=holds)
-        summary["log_truncated"] = run.truncated
-    return summary
+        return summarise(run.assessment(price_point), dropped=run.dropped_counts(),
+                         log_truncated=run.truncated)
 
 
 def _arm_kills(watch: _Watch, kill_after: dict, procs: dict) -> None:

@@ -37,6 +37,7 @@ import json
 import logging
 import math
 import os
+import statistics
 import sys
 import time
 from contextlib import contextmanager
@@ -77,7 +78,7 @@ TARGET_TIME_S = 12.0  # Fig. 4: "an average time cost of approximately 12 s"
 CLAIM_TIME_S = 11.5  # Fig. 3 text: "with the average travel time at 11.5 s"
 PANELS = (OCT_2021, OCT_2022)
 GAP_TOLERANCE = 0.10  # a measured gap "agrees" within 10 percentage points of the paper's
-CACHE_SCHEMA = 1
+CACHE_SCHEMA = 2  # 2: travel_time_s is arrival to exit (entry delay included)
 DEFAULT_CACHE = Path(".signalfree-cache") / "study"
 DEFAULT_OUT = Path("study-out")
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
@@ -132,7 +133,7 @@ def make_task(fleet: str, seed: int, n: int, rate: float, base: Params, w1: floa
 def compute_run(task: RunTask) -> dict[str, Any]:
     """Run ``task`` in this process and return its cache entry (heavy imports here)."""
     from signalfree.common.scenario import generate
-    from signalfree.launch.analysis.summary import summarise, trips_from_plans
+    from signalfree.launch.analysis.assessment import assess, status_counts
     from signalfree.launch.inprocess import run_inprocess
 
     params = Params.from_dict(task.params)
@@ -140,35 +141,34 @@ def compute_run(task: RunTask) -> dict[str, Any]:
     wall0, cpu0 = time.perf_counter(), time.process_time()
     result = run_inprocess(scenario, params, run_id=f"study-{task.key[:12]}")
     cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
-    trips = trips_from_plans(result.plans)
-    missing = [v.vid for v in scenario.vehicles if v.vid not in trips]
-    if missing:
-        raise SignalfreeError(f"{task.describe()}: no plans from {', '.join(missing)}")
-    s = summarise(trips, params, price=price(OCT_2022), scenario=scenario)
-    delays = {d["vid"]: d["total_delay_s"] for d in s["delayed_entries"]}
+    a = assess(result.plans, params, scenario=scenario, price=price(OCT_2022))
+    unfinished = [v.vid for v in scenario.vehicles if v.vid not in a.travel]
+    if unfinished:
+        raise SignalfreeError(f"{task.describe()}: no complete trip from "
+                              f"{', '.join(unfinished)}")
     vehicles = []
     for v in scenario.vehicles:
-        t = trips[v.vid]
+        t, tt = a.trips[v.vid], a.travel[v.vid]
         vehicles.append({
             "vid": v.vid, "vtype": t.vtype, "direction": t.direction, "order": t.order,
-            "travel_time_s": t.travel_time_s, "fuel_g": float(t.fuel_g),
-            "elec_J": float(t.elec_J),
+            "travel_time_s": tt.total_s, "control_zone_s": tt.control_zone_s,
+            "fuel_g": float(t.fuel_g), "elec_J": float(t.elec_J),
             "soc_start": None if t.soc is None else float(t.soc[0]),
             "soc_end": None if t.soc is None else float(t.soc[-1]),
-            "delay_s": float(delays.get(v.vid, 0.0)), "complete": bool(t.complete)})
-    safety = s["safety"]
-    violation_counts: dict[str, int] = {}
-    for f in safety["violations"]:
-        violation_counts[f["kind"]] = violation_counts.get(f["kind"], 0) + 1
+            "delay_s": tt.entry_delay_s, "complete": bool(t.complete)})
+    violations = a.verdict.violations
+    statuses = status_counts(a.trips)
     stats = {
-        "safety_ok": bool(safety["ok"]), "violations": len(safety["violations"]),
-        "violation_counts": violation_counts,
-        "violation_messages": [f["message"] for f in safety["violations"][:10]],
-        "warnings": len(safety["warnings"]),
-        "max_relax_gap": float(s["max_relax_gap"]), "max_slack_s": float(s["max_slack_s"]),
-        "status_counts": s["status_counts"], "incomplete": s["incomplete"],
-        "steps": int(sum(s["status_counts"].values())), "cpu_s": cpu_s, "wall_s": wall_s,
-        "solve_ms_p50": s["solve_ms_p50"],
+        "safety_ok": a.ok, "violations": len(violations),
+        "violation_counts": {k: n for k, n in a.verdict.counts().items()
+                             if n and any(f.kind == k for f in violations)},
+        "violation_messages": [f.message for f in violations[:10]],
+        "warnings": len(a.verdict.warnings),
+        "max_relax_gap": max(t.max_relax_gap for t in a.trips.values()),
+        "max_slack_s": max(t.max_slack_s for t in a.trips.values()),
+        "status_counts": statuses, "incomplete": list(a.incomplete),
+        "steps": int(sum(statuses.values())), "cpu_s": cpu_s, "wall_s": wall_s,
+        "solve_ms_p50": statistics.median(ms for t in a.trips.values() for ms in t.solve_ms),
     }
     return {"cache_schema": CACHE_SCHEMA, "key": task.key, "task": task.identity(),
             "vehicles": vehicles, "stats": stats}

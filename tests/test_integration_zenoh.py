@@ -9,7 +9,7 @@ from signalfree.common.keys import RunKeys
 from signalfree.common.params import Params
 from signalfree.launch.recording import LogReader, LogWriter
 from signalfree.common.scenario import from_vehicles
-from signalfree.launch.analysis.summary import summarise, trips_from_plans
+from signalfree.launch.analysis.assessment import assess
 from signalfree.launch.analysis.prices import price
 from signalfree.common.messages import decode_message, PlanMessage
 from signalfree.common.zenoh_bus import ZenohBus, open_router
@@ -82,5 +82,5 @@ def test_three_cavs_over_loopback_zenoh(tmp_path):
     assert {v: len(m) for v, m in plans.items()} == {"v01": 81, "v02": 81, "v03": 81}
     assert relayed == 81 * 3  # v02 gets v01's plans; v03 gets v01's (h) and v02's (q)
     assert [m.used for m in plans["v03"]][5][0][0] == "v01"
-    summary = summarise(trips_from_plans(plans), P, price=price("2022-10"), scenario=sc)
-    assert summary["safety"]["ok"], summary["safety"]
+    assessment = assess(plans, P, scenario=sc, price=price("2022-10"))
+    assert assessment.ok, assessment.verdict.to_dict()

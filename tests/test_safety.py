@@ -226,8 +226,16 @@ def test_bad_inputs():
         Trajectory("v01", 1, "Q", "cv", tr.k, tr.t_s, tr.v_mps)
     with pytest.raises(ValueError):
         check([tr, traj("v01", 2, "S", 5.0)], ROAD)
-    with pytest.raises(ValueError):
-        check([tr, traj("v02", 1, "S", 5.0)], ROAD)
+
+
+
+def test_duplicate_crossing_order_is_a_violation_not_an_error():
+    tr = traj("v01", 1, "N", 0.0)
+    verdict = check([tr, traj("v02", 1, "S", 5.0)], ROAD)
+    assert not verdict.ok
+    dup = [f for f in verdict.violations if f.kind == "duplicate_order"]
+    assert [(f.vid, f.other_vid) for f in dup] == [("v02", "v01")]  # v01 was first in time
+    assert verdict.counts()["duplicate_order"] == 1
 
 
 def test_trajectory_arrays_are_read_only_copies():

@@ -27,6 +27,7 @@ how many positions break the rule.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
@@ -37,9 +38,14 @@ from signalfree.common.params import RoadParams
 DIRECTIONS = ("N", "S", "E", "W")
 _AXIS = {"N": 0, "S": 0, "E": 1, "W": 1}  # N/S opposite, E/W opposite, N/S ⟂ E/W
 
-VIOLATION_KINDS = ("rear_end", "lateral", "order", "non_finite")
+VIOLATION_KINDS = ("rear_end", "lateral", "order", "non_finite", "duplicate_order")
 WARNING_KINDS = ("speed_gap", "opposite_order", "speed_bounds", "exit_speed", "soc_bounds",
                  "time_step", "missing_steps", "incomplete")
+# The unit of each kind's margin (the assessment adds kinds of its own, with their units).
+UNITS = {"rear_end": "s", "speed_gap": "s", "lateral": "s", "order": "s",
+         "non_finite": "samples", "duplicate_order": "", "opposite_order": "s",
+         "speed_bounds": "m/s", "exit_speed": "m/s", "soc_bounds": "", "time_step": "(relative)",
+         "missing_steps": "steps", "incomplete": "m"}
 
 
 def _frozen_array(values: Any, dtype: Any, name: str, vid: str) -> np.ndarray:
@@ -105,10 +111,16 @@ class Finding:
     margin: float  # how far inside the rule, in its unit (docs/scenarios.md); < 0 = broken
     message: str
 
+    @property
+    def unit(self) -> str:
+        """The unit of :attr:`margin` ("" for a pure number or a count of its own)."""
+        return UNITS.get(self.kind, "")
+
     def to_dict(self) -> dict[str, Any]:
         margin = self.margin if np.isfinite(self.margin) else None  # strict JSON has no inf
         return {"kind": self.kind, "vid": self.vid, "other_vid": self.other_vid, "k": self.k,
-                "position_m": self.position_m, "margin": margin, "message": self.message}
+                "position_m": self.position_m, "margin": margin, "unit": self.unit,
+                "message": self.message}
 
 
 @dataclass(frozen=True)
@@ -122,9 +134,9 @@ class Verdict:
         return not self.violations
 
     def counts(self) -> dict[str, int]:
-        """Number of findings of each kind (violations and warnings)."""
+        """Number of findings of each kind (violations and warnings), zero ones included."""
         out = {kind: 0 for kind in VIOLATION_KINDS + WARNING_KINDS}
-        for f in self.violations + self.warnings:
+        for f in list(self.violations) + list(self.warnings):
             out[f.kind] = out.get(f.kind, 0) + 1
         return out
 
@@ -193,10 +205,21 @@ def check(trajectories: Sequence[Trajectory], road: RoadParams, *, warnings: boo
     vids = [t.vid for t in trajs]
     if len(set(vids)) != len(vids):
         raise ValueError("check: duplicate vids among the trajectories")
-    orders = [t.order for t in trajs]
-    if len(set(orders)) != len(orders):
-        raise ValueError("check: duplicate crossing orders among the trajectories")
     rep = _Report(road.ds_m)
+    # duplicate_order: two CAVs given one crossing order is a violation of its own; the CAVs
+    # sharing it are ranked by their first recorded time (then vid), so the rest can still be
+    # checked in an order that is total.
+    by_order: dict[int, list[Trajectory]] = {}
+    for t in trajs:
+        by_order.setdefault(t.order, []).append(t)
+    for order, group in sorted(by_order.items()):
+        if len(group) > 1:
+            names = [t.vid for t in sorted(group, key=lambda t: (float(t.t_s[0]), t.vid))]
+            rep.add(True, "duplicate_order", names[1], names[0], None, math.nan,
+                    f"{', '.join(names)} all have crossing order {order}")
+    rank = {t.vid: i for i, t in enumerate(
+        sorted(trajs, key=lambda t: (t.order, float(t.t_s[0]), t.vid)), start=1)}
+    orders = [rank[t.vid] for t in trajs]
     a_brake = abs(road.a_min_mps2)
     k_in, k_out = road.entry_step, road.exit_step
 
@@ -265,8 +288,8 @@ def check(trajectories: Sequence[Trajectory], road: RoadParams, *, warnings: boo
     bad_order = pair & later & (d_in < -time_tol_s)
     for i, z in zip(*np.nonzero(bad_order)):
         rep.add(True, "order", trajs[i].vid, trajs[z].vid, k_in, float(d_in[i, z]),
-                f"{trajs[i].vid} (order {orders[i]}) enters the merging zone {-d_in[i, z]:.6g} s "
-                f"before {trajs[z].vid} (order {orders[z]})")
+                f"{trajs[i].vid} (order {trajs[i].order}) enters the merging zone {-d_in[i, z]:.6g} s "
+                f"before {trajs[z].vid} (order {trajs[z].order})")
 
     if warnings:
         # opposite_order: exit order of opposite pairs. (Their entry order is "order" above.)
@@ -277,8 +300,9 @@ def check(trajectories: Sequence[Trajectory], road: RoadParams, *, warnings: boo
         bad_opp = both_out & later & opp & (d_out < -time_tol_s)
         for i, z in zip(*np.nonzero(bad_opp)):
             rep.add(False, "opposite_order", trajs[i].vid, trajs[z].vid, k_out, float(d_out[i, z]),
-                    f"{trajs[i].vid} (order {orders[i]}) leaves the merging zone "
-                    f"{-d_out[i, z]:.6g} s before the opposite {trajs[z].vid} (order {orders[z]})")
+                    f"{trajs[i].vid} (order {trajs[i].order}) leaves the merging zone "
+                    f"{-d_out[i, z]:.6g} s before the opposite {trajs[z].vid} "
+                    f"(order {trajs[z].order})")
         v_bar = road.v_exit_mps
         for tr in trajs:
             good = finite(tr)
@@ -326,10 +350,9 @@ def check(trajectories: Sequence[Trajectory], road: RoadParams, *, warnings: boo
                         f"not the whole trip k=0..{k_out}")
 
     key = {kind: i for i, kind in enumerate(VIOLATION_KINDS + WARNING_KINDS)}
-    rank = {t.vid: t.order for t in trajs}
 
     def sort_key(f: Finding) -> tuple:
-        return (key[f.kind], rank.get(f.vid, 0), -1 if f.k is None else f.k)
+        return (key.get(f.kind, len(key)), rank.get(f.vid, 0), -1 if f.k is None else f.k)
 
     return Verdict(sorted(rep.violations, key=sort_key), sorted(rep.warnings, key=sort_key),
                    n_vehicles=n)

@@ -1,84 +1,25 @@
-"""What a run measured, from its plan messages alone: the summary of ``signalfree run``.
+"""The summary ``signalfree run`` prints: the run's assessment plus what the run itself counted.
 
-Everything here is computed from the messages the agents published (live, or read back from an
-MCAP log), so a live run, an in-process run and a log give the same summary.
+The verdict, travel times and costs are the assessment's (``assessment.py``), the same that
+``audit`` and the other log commands report; the summary adds solve statistics, plan
+statuses, relaxation tightness and the dropped-message counts from the run's events.
 
 Use::
 
-    trips = trips_from_plans(plans_by_vid)          # {vid: [PlanMessage k=0..80]}
-    summary = summarise(trips, scenario, params, price=price(OCT_2022))
-    summary["safety"]["ok"], summary["mean_travel_time_s"]
+    from signalfree.launch import open_log
+    with open_log("run.mcap") as log:
+        s = summarise(log.assessment(price("2022-10")), dropped=log.dropped_counts(),
+                      log_truncated=log.truncated)
+    print(format_summary(s))        # or json.dumps(s): every value is JSON-able
 """
 
 from __future__ import annotations
 
-from collections import Counter
-from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from signalfree.launch.analysis.cost import CostModel, fleet_mean_cost, shev_energy_per_soc_j, trip_cost
-from signalfree.common.messages import STATUS_EXIT, PlanMessage
-from signalfree.common.params import Params
-from signalfree.launch.analysis.prices import PricePoint
-from signalfree.launch.analysis.safety import Trajectory, check
-
-
-@dataclass(frozen=True)
-class Trip:
-    """One CAV's applied trajectory and consumption, from its plan messages."""
-
-    vid: str
-    vtype: str
-    direction: str
-    order: int
-    k: np.ndarray
-    t_s: np.ndarray
-    v_mps: np.ndarray
-    soc: np.ndarray | None
-    fuel_g: float
-    elec_J: float
-    complete: bool  # reached L+S (an exit message)
-    solve_ms: tuple[float, ...]
-    statuses: tuple[str, ...]
-    max_relax_gap: float
-    max_slack_s: float
-    max_step_time_error_s: float  # largest |planned − applied| time of a step
-    pids: frozenset[int]
-
-    @property
-    def travel_time_s(self) -> float:
-        return float(self.t_s[-1] - self.t_s[0])
-
-    def trajectory(self) -> Trajectory:
-        return Trajectory(self.vid, self.order, self.direction, self.vtype, self.k, self.t_s,
-                          self.v_mps, self.soc)
-
-
-def trips_from_plans(plans_by_vid: Mapping[str, Sequence[PlanMessage]]) -> dict[str, Trip]:
-    trips = {}
-    for vid, plans in plans_by_vid.items():
-        plans = sorted(plans, key=lambda m: m.k)
-        if not plans:
-            continue
-        last = plans[-1]
-        steps = [m for m in plans if m.status != STATUS_EXIT]
-        soc = None if plans[0].soc is None else np.array([m.soc for m in plans], dtype=float)
-        trips[vid] = Trip(
-            vid=vid, vtype=last.vtype, direction=last.direction, order=last.order,
-            k=np.array([m.k for m in plans]), t_s=np.array([m.t for m in plans]),
-            v_mps=np.array([m.v for m in plans]), soc=soc, fuel_g=last.fuel_g,
-            elec_J=last.elec_J, complete=last.status == STATUS_EXIT,
-            solve_ms=tuple(m.solve_ms for m in steps),
-            statuses=tuple(m.status for m in steps),
-            max_relax_gap=max((m.relax_gap for m in steps), default=0.0),
-            max_slack_s=max((m.slack_s for m in steps), default=0.0),
-            max_step_time_error_s=max(
-                (abs((a.pred_t[1] - a.pred_t[0]) - (b.t - a.t)) for a, b in zip(plans, plans[1:])
-                 if len(a.pred_t) > 1 and b.k == a.k + 1), default=0.0),
-            pids=frozenset(m.pid for m in plans))
-    return trips
+from signalfree.launch.analysis.assessment import Assessment, status_counts
 
 
 def _percentile(values: Iterable[float], q: float) -> float:
@@ -86,99 +27,80 @@ def _percentile(values: Iterable[float], q: float) -> float:
     return float(np.percentile(arr, q)) if arr.size else 0.0
 
 
-def trip_costs(trips: Mapping[str, Trip], price: PricePoint, model: CostModel | None = None,
-               params: Params | None = None) -> dict[str, Any]:
-    model = model or CostModel()
-    pack_j = shev_energy_per_soc_j(params.shev) if params is not None else None
-    out = {}
-    for vid, trip in trips.items():
-        soc0 = None if trip.soc is None else float(trip.soc[0])
-        soc1 = None if trip.soc is None else float(trip.soc[-1])
-        out[vid] = trip_cost(trip.vtype, trip.fuel_g, trip.elec_J, soc0, soc1, price, model,
-                             shev_battery_energy_per_soc_j=pack_j)
-    return out
-
-
-def summarise(trips: Mapping[str, Trip], params: Params, *, price: PricePoint,
-              scenario=None, dropped: Mapping[str, int] | None = None,
-              entry_holds: Mapping[str, float] | None = None) -> dict[str, Any]:
+def summarise(a: Assessment, *, dropped: Mapping[str, int] | None = None,
+              log_truncated: bool = False) -> dict[str, Any]:
     """The run summary as a JSON-able dict (``signalfree run --json`` prints it)."""
-    road = params.road
-    costs = trip_costs(trips, price, params=params)
-    fleet = fleet_mean_cost(costs.values())
-    fleet_soc = fleet_mean_cost(costs.values(), field="pence_total_soc_corrected")
-    by_type: dict[str, dict[str, Any]] = {}
-    for vtype in sorted({t.vtype for t in trips.values()}):
-        mine = [t for t in trips.values() if t.vtype == vtype]
-        by_type[vtype] = {
-            "n": len(mine),
-            "mean_travel_time_s": float(np.mean([t.travel_time_s for t in mine])),
-            "mean_fuel_g": float(np.mean([t.fuel_g for t in mine])),
-            "mean_elec_J": float(np.mean([t.elec_J for t in mine])),
-            "mean_cost_pence": fleet[vtype].mean_pence,
-            "mean_cost_soc_corrected_pence": fleet_soc[vtype].mean_pence,
-        }
-    verdict = check([t.trajectory() for t in trips.values()], road)
-    statuses = Counter(s for t in trips.values() for s in t.statuses)
+    trips = a.trips
     solve = [ms for t in trips.values() for ms in t.solve_ms]
-    delayed = []
-    if scenario is not None:
-        for v in scenario.vehicles:
-            hold = (entry_holds or {}).get(v.vid)
-            if hold is None and v.vid in trips:
-                hold = max(0.0, float(trips[v.vid].t_s[0]) - v.admit_s)
-            total = v.delay_s + (hold or 0.0)
-            if total > 1e-9:
-                delayed.append({"vid": v.vid, "arrival_s": v.arrival_s,
-                                "schedule_delay_s": v.delay_s, "entry_hold_s": hold or 0.0,
-                                "total_delay_s": total})
-    incomplete = sorted(v for v, t in trips.items() if not t.complete)
+    delayed = [{"vid": t.vid, "arrival_s": t.arrival_s, "entry_s": t.entry_s,
+                "entry_delay_s": t.entry_delay_s}
+               for t in a.travel.values() if t.entry_delay_s > 1e-9]
+    delayed.sort(key=lambda d: (d["arrival_s"], d["vid"]))
+    whole = a.to_dict()
     return {
         "vehicles": len(trips),
-        "incomplete": incomplete,
-        "mean_travel_time_s": float(np.mean([t.travel_time_s for t in trips.values()]))
-        if trips else 0.0,
-        "price_period": price.period,
-        "by_type": by_type,
+        "completed": len(a.travel),
+        "incomplete": list(a.incomplete),
+        "missing": list(a.missing),
+        "mean_travel_time_s": whole["mean_travel_time_s"],
+        "mean_entry_delay_s": whole["mean_entry_delay_s"],
+        "mean_control_zone_s": whole["mean_control_zone_s"],
+        "price_period": None if a.price is None else a.price.period,
+        "by_type": whole["by_type"],
         "solve_ms_p50": _percentile(solve, 50),
         "solve_ms_p99": _percentile(solve, 99),
-        "status_counts": dict(sorted(statuses.items())),
+        "status_counts": status_counts(trips),
         "max_relax_gap": max((t.max_relax_gap for t in trips.values()), default=0.0),
         "max_slack_s": max((t.max_slack_s for t in trips.values()), default=0.0),
         "max_step_time_error_s": max((t.max_step_time_error_s for t in trips.values()),
                                      default=0.0),
         "delayed_entries": delayed,
-        "dropped_messages": dict(dropped or {}),
+        "dropped_messages": dict(sorted((dropped or {}).items())),
         "processes": len({p for t in trips.values() for p in t.pids}),
-        "safety": verdict.to_dict(),
+        "log_truncated": log_truncated,
+        "safety": whole["verdict"],
     }
+
+
+def _num(value: float | None, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
 
 
 def format_summary(s: Mapping[str, Any]) -> str:
     """The human-readable form of :func:`summarise`."""
-    lines = [f"vehicles: {s['vehicles']}" + (f"  (incomplete: {', '.join(s['incomplete'])})"
-                                              if s["incomplete"] else ""),
-             f"mean travel time: {s['mean_travel_time_s']:.2f} s",
+    head = f"vehicles: {s['vehicles']}, completed {s['completed']}"
+    if s["incomplete"]:
+        head += f"  (incomplete: {', '.join(s['incomplete'])})"
+    if s.get("missing"):
+        head += f"  (no plan: {', '.join(s['missing'])})"
+    lines = [head,
+             f"mean travel time: {_num(s['mean_travel_time_s'], '.2f')} s = entry delay "
+             f"{_num(s['mean_entry_delay_s'], '.2f')} s + control zone "
+             f"{_num(s['mean_control_zone_s'], '.2f')} s (arrival to exit, completed trips)",
              f"cost at {s['price_period']} prices:"]
     for vtype, row in s["by_type"].items():
-        extra = (f" (SOC-corrected {row['mean_cost_soc_corrected_pence']:.2f} p)"
+        extra = (f" (SOC-corrected {_num(row['mean_cost_soc_corrected_pence'], '.2f')} p)"
                  if vtype == "shev" else "")
-        lines.append(f"  {vtype:4}  n={row['n']:2d}  travel {row['mean_travel_time_s']:6.2f} s  "
-                     f"fuel {row['mean_fuel_g']:6.2f} g  elec {row['mean_elec_J'] / 1e3:8.1f} kJ"
-                     f"  cost {row['mean_cost_pence']:6.2f} p{extra}")
+        elec = None if row["mean_elec_J"] is None else row["mean_elec_J"] / 1e3
+        lines.append(f"  {vtype:4}  n={row['n']:2d}  travel "
+                     f"{_num(row['mean_travel_time_s'], '6.2f')} s  "
+                     f"fuel {_num(row['mean_fuel_g'], '6.2f')} g  elec {_num(elec, '8.1f')} kJ"
+                     f"  cost {_num(row['mean_cost_pence'], '6.2f')} p{extra}")
     lines.append(f"solve: p50 {s['solve_ms_p50']:.2f} ms, p99 {s['solve_ms_p99']:.2f} ms; "
                  f"statuses {s['status_counts']}")
     lines.append(f"relaxation tightness: max ζ·v − 1 = {s['max_relax_gap']:.2e}; "
                  f"max time-bound slack {s['max_slack_s']:.2e} s; largest planned − applied "
-                 f"step time {s.get('max_step_time_error_s', 0.0):.2e} s")
+                 f"step time {s['max_step_time_error_s']:.2e} s")
     d = s["delayed_entries"]
     lines.append(f"delayed entries: {len(d)}" + ("" if not d else " (" + ", ".join(
-        f"{e['vid']} +{e['total_delay_s']:.2f} s" for e in d) + ")"))
+        f"{e['vid']} +{e['entry_delay_s']:.2f} s" for e in d) + ")"))
     dropped = s["dropped_messages"]
     lines.append(f"dropped messages: {sum(dropped.values()) if dropped else 0}"
                  + (f" {dropped}" if dropped else ""))
+    if s.get("log_truncated"):
+        lines.append("log: TRUNCATED (the recorder did not close it; see `signalfree recover`)")
     safety = s["safety"]
-    verdict = "SAFE" if safety.get("ok") else "VIOLATION"
+    verdict = "SAFE" if safety.get("ok") else "UNSAFE"
     lines.append(f"safety verdict: {verdict} ({len(safety.get('violations', []))} violations, "
                  f"{len(safety.get('warnings', []))} warnings)")
     for v in safety.get("violations", [])[:10]:
