@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 
 from signalfree.common.params import Params
-from signalfree.launch import cli, study
+from signalfree.launch import cli
+from signalfree.launch.study import aggregate, cache, claims, runs, tasks
 
 
 def run_study(*argv: str) -> tuple[int, str, str, float]:
@@ -166,50 +167,50 @@ def test_bad_arguments_exit_2(tmp_path, argv):
 
 def test_cache_key_covers_every_input():
     base = Params()
-    key = study.make_task("shev", 1, 20, 700, base, 4.0).key
-    assert key == study.make_task("shev", 1, 20, 700.0, Params(), 4).key  # stable
-    others = [study.make_task("bev", 1, 20, 700, base, 4.0),
-              study.make_task("shev", 2, 20, 700, base, 4.0),
-              study.make_task("shev", 1, 19, 700, base, 4.0),
-              study.make_task("shev", 1, 20, 600, base, 4.0),
-              study.make_task("shev", 1, 20, 700, base, 4.5),
-              study.make_task("shev", 1, 20, 700, base.replace(road={"t_delta_s": 1.2}), 4.0)]
+    key = tasks.make_task("shev", 1, 20, 700, base, 4.0).key
+    assert key == tasks.make_task("shev", 1, 20, 700.0, Params(), 4).key  # stable
+    others = [tasks.make_task("bev", 1, 20, 700, base, 4.0),
+              tasks.make_task("shev", 2, 20, 700, base, 4.0),
+              tasks.make_task("shev", 1, 19, 700, base, 4.0),
+              tasks.make_task("shev", 1, 20, 600, base, 4.0),
+              tasks.make_task("shev", 1, 20, 700, base, 4.5),
+              tasks.make_task("shev", 1, 20, 700, base.replace(road={"t_delta_s": 1.2}), 4.0)]
     assert len({key} | {t.key for t in others}) == 1 + len(others)
-    assert study.make_task("shev", 1, 20, 700, base, 4.0).identity()["software_version"]
+    assert tasks.make_task("shev", 1, 20, 700, base, 4.0).identity()["software_version"]
 
 
 def test_cache_entry_of_another_run_is_rejected():
-    task = study.make_task("cv", 1, 2, 700, Params(), 4.0)
-    other = study.make_task("cv", 2, 2, 700, Params(), 4.0)
+    task = tasks.make_task("cv", 1, 2, 700, Params(), 4.0)
+    other = tasks.make_task("cv", 2, 2, 700, Params(), 4.0)
     vehicle = {"vid": "v01", "vtype": "cv", "travel_time_s": 12.0, "fuel_g": 5.0, "elec_J": 0.0,
                "soc_start": None, "soc_end": None, "delay_s": 0.0}
-    stats = {k: 0 for k in study.STATS_FIELDS}
-    entry = {"cache_schema": study.CACHE_SCHEMA, "key": task.key, "task": task.identity(),
+    stats = {k: 0 for k in runs.STATS_FIELDS}
+    entry = {"cache_schema": runs.CACHE_SCHEMA, "key": task.key, "task": task.identity(),
              "vehicles": [vehicle, {**vehicle, "vid": "v02"}], "stats": stats}
-    assert study._valid_entry(entry, task) is None
-    assert study._valid_entry(entry, other) == "written for another run"
-    assert study._valid_entry({**entry, "vehicles": [vehicle]}, task)
-    assert study._valid_entry({**entry, "cache_schema": 0}, task)
+    assert cache._valid_entry(entry, task) is None
+    assert cache._valid_entry(entry, other) == "written for another run"
+    assert cache._valid_entry({**entry, "vehicles": [vehicle]}, task)
+    assert cache._valid_entry({**entry, "cache_schema": 0}, task)
     broken = {**entry, "vehicles": [vehicle, {**vehicle, "vid": "v02", "fuel_g": "x"}]}
-    assert "fuel_g" in study._valid_entry(broken, task)
+    assert "fuel_g" in cache._valid_entry(broken, task)
 
 
 def test_find_w1_interpolates_in_log_w1_and_falls_back_to_the_nearest_point():
     curve = [{"w1": 1.0, "mean_travel_time_s": 14.0}, {"w1": 4.0, "mean_travel_time_s": 13.0},
              {"w1": 16.0, "mean_travel_time_s": 11.0}]
-    found = study.find_w1(curve, 12.0)
+    found = aggregate.find_w1(curve, 12.0)
     assert found["bracketed"] and found["w1"] == pytest.approx(8.0)  # halfway in log W1
     assert "W1=4" in found["note"] and "W1=16" in found["note"]
-    assert study.find_w1(curve, 14.0)["w1"] == 1.0
-    out = study.find_w1(curve, 10.0)
+    assert aggregate.find_w1(curve, 14.0)["w1"] == 1.0
+    out = aggregate.find_w1(curve, 10.0)
     assert not out["bracketed"] and out["w1"] == 16.0 and "outside" in out["note"]
 
 
 def test_interp_clamps_and_says_so():
     pts = [(12.0, 1.0), (14.0, 3.0)]
-    assert study.interp(pts, 13.0) == (2.0, 13.0, False)
-    assert study.interp(pts, 11.0) == (1.0, 12.0, True)
-    assert study.interp(pts, 15.0) == (3.0, 14.0, True)
+    assert aggregate.interp(pts, 13.0) == (2.0, 13.0, False)
+    assert aggregate.interp(pts, 11.0) == (1.0, 12.0, True)
+    assert aggregate.interp(pts, 15.0) == (3.0, 14.0, True)
 
 
 def test_gap_at_time_obeys_the_price_ratio_factor():
@@ -227,8 +228,8 @@ def test_gap_at_time_obeys_the_price_ratio_factor():
     trade = {"curves": {
         "shev": curve([(11.6, 0.010), (13.0, 0.008)], lambda p: p.petrol_p_per_l),
         "bev": curve([(11.6, 0.004), (13.0, 0.003)], lambda p: p.electricity_gbp_per_mwh)}}
-    g21 = study.gap_at_time(trade, OCT_2021, 11.5)
-    g22 = study.gap_at_time(trade, OCT_2022, 11.5)
+    g21 = claims.gap_at_time(trade, OCT_2021, 11.5)
+    g22 = claims.gap_at_time(trade, OCT_2022, 11.5)
     assert g22["t_used"] == pytest.approx(11.6) and "outside" in g22["note"]
     factor = shev_bev_ratio_factor(p21, p22)
     for kind in ("plain", "soc"):
