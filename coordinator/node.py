@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import math
-import signal
 import threading
 from collections import deque
 from dataclasses import dataclass, fields
@@ -39,6 +38,7 @@ from signalfree.common.errors import (
     UnknownKeyError,
 )
 from signalfree.common.keys import RunKeys, check_id, vid_of
+from signalfree.common.signals import SignalStop
 from signalfree.common.messages import (
     AnnounceMessage,
     AssignMessage,
@@ -462,23 +462,17 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
                         format="%(asctime)s coordinator %(levelname)s %(name)s: %(message)s")
     logging.getLogger("signalfree").setLevel(level)
     stop = stop if stop is not None else threading.Event()
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            previous[signum] = signal.signal(signum, lambda *_: stop.set())
-    try:
+    with SignalStop(on_signal=None) as signals:
         bus = _open_bus(config.endpoint, config.allow_hostname)
         try:
             with Coordinator(bus, config.run_id, config.roster,
                              vanish_grace_s=config.vanish_grace_s,
                              roster_tol_s=config.roster_tol_s,
                              emit_drop_events=config.emit_drop_events) as coordinator:
-                while not stop.wait(0.5):
+                # a signal ends the wait at once; ``stop`` (a caller's thread) within 0.5 s
+                while not signals.wait(0.5) and not stop.is_set():
                     pass
                 log.info("coordinator stopping: %s", coordinator.counters.to_dict())
         finally:
             bus.close()
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
     return 0

@@ -733,7 +733,7 @@ def main(config: ReplayConfig, *, stop: StopFlag | None = None, out=None) -> int
     ``stop``). Signal handlers are installed only when called from the main thread."""
     from signalfree.common.zenoh_bus import ZenohBus, open_router
     from signalfree.common.zenoh_config import client_config
-    from signalfree.launch.router import SignalStop
+    from signalfree.common.signals import SignalStop
 
     out = out or sys.stdout
     stop = stop or StopFlag()

@@ -56,7 +56,7 @@ from signalfree.common.messages import STATUS_EXIT, PlanMessage, decode_message
 from signalfree.launch.recording import META_PARAMS, META_SCENARIO, LogWriter
 from signalfree.common.zenoh_bus import ZenohBus
 from signalfree.common.zenoh_config import check_endpoint, client_config
-from signalfree.launch.router import SignalStop
+from signalfree.common.signals import SignalStop
 
 log = logging.getLogger(__name__)
 

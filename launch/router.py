@@ -21,55 +21,13 @@ Use::
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
-from collections.abc import Callable
-from typing import Any
 
 from signalfree.common.errors import ConfigError, SignalfreeError
+from signalfree.common.signals import SignalStop
 from signalfree.common.zenoh_bus import open_router
 
 READY = "router ready"
-
-
-class SignalStop:
-    """SIGTERM/SIGINT request a stop while inside the ``with`` block (enter it in the main
-    thread). ``wait()`` blocks until then; ``on_signal`` is also called from the handler.
-
-    Not a ``threading.Event``: ``Event.set`` takes a plain lock, and a handler that runs while
-    the main thread holds that lock would deadlock; this Condition is on an RLock.
-    """
-
-    SIGNALS = (signal.SIGTERM, signal.SIGINT)
-
-    def __init__(self, on_signal: Callable[[], None] | None = None) -> None:
-        self._cond = threading.Condition(threading.RLock())
-        self._on_signal = on_signal
-        self._old: dict[int, Any] = {}
-        self.received: int | None = None  # the signal number, once one came
-
-    def __enter__(self) -> SignalStop:
-        for sig in self.SIGNALS:
-            self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-        self._old.clear()
-
-    def _handle(self, signum: int, _frame: object) -> None:
-        with self._cond:
-            self.received = signum
-            self._cond.notify_all()
-        if self._on_signal is not None:
-            self._on_signal()
-
-    def wait(self, timeout_s: float | None = None) -> bool:
-        """Block until a signal came (True) or ``timeout_s`` passed (False)."""
-        with self._cond:
-            return self._cond.wait_for(lambda: self.received is not None, timeout=timeout_s)
 
 
 def main(port: int | None, *, listen: str | None = None) -> int:
