@@ -4,7 +4,7 @@ The same :class:`~signalfree.coordinator.node.Coordinator` and
 :class:`~signalfree.vehicle_agent.agent.AgentCore` as the distributed run, on
 :class:`~signalfree.common.bus.InMemoryBus`. A deterministic scheduler advances any agent whose
 predecessor plans are known, so the applied states are the same as in the multi-process run
-(``tests/test_inprocess_equivalence.py`` checks it bit for bit). Used by sweeps (``signalfree
+(``tests/test_run_e2e.py`` checks it bit for bit). Used by sweeps (``signalfree
 study``) and tests; optionally records to MCAP through the real recorder.
 
 Use::

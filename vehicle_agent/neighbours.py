@@ -4,7 +4,7 @@ A CAV i keeps, for each predecessor it is sent (h ahead in its lane, q the last 
 p the last opposite), a :class:`PredecessorTrack`: every plan that predecessor published, in k
 order (its information set I(k)). At its own step k, i uses the plan that was *current* at its
 own sim time t_i(k): the plan made at the predecessor's step k̄ with
-t(k̄Δs) ≤ t_i(k) < t((k̄+1)Δs) (MODEL-NOTES). The predecessor's time at a grid position n is
+t(k̄Δs) ≤ t_i(k) < t((k̄+1)Δs) (docs/model-notes.md). The predecessor's time at a grid position n is
 
 - its applied time, for n ≤ k̄ (the first entry of its plan n, i.e. its past),
 - its plan k̄'s prediction, for k̄ < n ≤ k̄ + N_p,
@@ -191,7 +191,7 @@ def entry_hold(track: PredecessorTrack | None, t_sched_s: float, v0_mps: float,
                params: Params) -> float | None:
     """The admission time after the entry hold, or None while the leader's state is unknown.
 
-    Assumption 3 at s = 0 is not enough once physics is true (MODEL-NOTES): a fast CAV behind a
+    Assumption 3 at s = 0 is not enough once physics is true (docs/model-notes.md): a fast CAV behind a
     crawling one cannot keep its gap. Like SUMO delaying an unsafe insertion, a CAV is held at
     the control-zone boundary until its lane leader is at least ``safe_entry_gap_m`` ahead and
     entered at least t_δ (plus the estimate margin) earlier, checked every 0.1 s of sim time on the leader's applied trajectory (so the result does not

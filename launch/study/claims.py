@@ -1,7 +1,7 @@
 """The paper's claims beside the values measured here: :func:`claim_rows`, the claims table.
 
 Each row is ``{"claim", "paper", "measured", "verdict", "note"}`` (strings), from the claims in
-MODEL-NOTES ("Claims"): CV always the most expensive (:func:`cv_most_expensive`), the sHEV–BEV
+docs/model-notes.md ("Claims"): CV always the most expensive (:func:`cv_most_expensive`), the sHEV–BEV
 cost gaps at ≈11.5 s on the trade-off curves (:func:`gap_at_time`) and at ≈12 s in the price
 study, and FIFO with no conflict. A gap "agrees" within :data:`GAP_TOLERANCE` of the paper's,
 with the plain or the SOC-corrected sHEV cost. :func:`pct` formats a fraction for every table.
@@ -111,7 +111,7 @@ def _gap_verdict(m: Mapping[str, float], paper: float) -> str:
 
 def claim_rows(setup: Setup, trade: Mapping[str, Any], prices: Mapping[str, Any],
            stats: Mapping[str, Any]) -> list[dict[str, str]]:
-    """The paper's claims (MODEL-NOTES "Claims") beside the values measured here."""
+    """The paper's claims (docs/model-notes.md "Claims") beside the values measured here."""
     rows: list[dict[str, str]] = []
     cv = cv_most_expensive(trade, prices)
     if cv["comparisons"] == 0:

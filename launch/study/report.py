@@ -178,7 +178,7 @@ def _discussion(setup: Setup, trade: Mapping[str, Any], prices: Mapping[str, Any
             f"- **The two gap claims cannot both hold.** For fixed runs, every cost is linear in "
             f"its own price, so (1 + gap) scales by (petrol/electricity) between periods: "
             f"×{f1:.3f} from Oct 2021 to Oct 2022 and ×{f2:.3f} from 2021 Q4 "
-            "(`launch/analysis/cost.shev_bev_ratio_factor`, MODEL-NOTES). The paper's 0 % (Oct 2022) "
+            "(`launch/analysis/cost.shev_bev_ratio_factor`, docs/model-notes.md). The paper's 0 % (Oct 2022) "
             f"implies {pct(1 / f1 - 1)} in Oct 2021, not 53 %; its 30 % (Oct 2022) implies "
             f"{pct(1.30 / f2 - 1)} in 2021 Q4, not 83 %; and 0 % and 30 % at nearly the same "
             "operating point contradict each other. Our gaps obey these factors exactly, so at "
