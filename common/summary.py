@@ -100,8 +100,7 @@ def trip_costs(trips: Mapping[str, Trip], price: PricePoint, model: CostModel | 
 
 
 def summarise(trips: Mapping[str, Trip], params: Params, *, price: PricePoint,
-              scenario=None, dropped: Mapping[str, int] | None = None,
-              entry_holds: Mapping[str, float] | None = None) -> dict[str, Any]:
+              scenario=None, dropped: Mapping[str, int] | None = None) -> dict[str, Any]:
     """The run summary as a JSON-able dict (``signalfree run --json`` prints it)."""
     road = params.road
     costs = trip_costs(trips, price, params=params)
@@ -121,17 +120,19 @@ def summarise(trips: Mapping[str, Trip], params: Params, *, price: PricePoint,
     verdict = check([t.trajectory() for t in trips.values()], road)
     statuses = Counter(s for t in trips.values() for s in t.statuses)
     solve = [ms for t in trips.values() for ms in t.solve_ms]
+    # A CAV's entry delay is its actual entry (the time of its first plan, k = 0) minus its
+    # arrival, whatever held it: the schedule (admit_s) or the agent's entry rule.
     delayed = []
     if scenario is not None:
         for v in scenario.vehicles:
-            hold = (entry_holds or {}).get(v.vid)
-            if hold is None and v.vid in trips:
-                hold = max(0.0, float(trips[v.vid].t_s[0]) - v.admit_s)
-            total = v.delay_s + (hold or 0.0)
+            if v.vid not in trips or trips[v.vid].k[0] != 0:
+                continue  # no record of its entry (a truncated log): nothing to measure
+            entry_s = float(trips[v.vid].t_s[0])
+            total = entry_s - v.arrival_s
             if total > 1e-9:
-                delayed.append({"vid": v.vid, "arrival_s": v.arrival_s,
-                                "schedule_delay_s": v.delay_s, "entry_hold_s": hold or 0.0,
-                                "total_delay_s": total})
+                delayed.append({"vid": v.vid, "arrival_s": v.arrival_s, "entry_s": entry_s,
+                                "schedule_delay_s": v.delay_s,
+                                "entry_hold_s": entry_s - v.admit_s, "total_delay_s": total})
     incomplete = sorted(v for v, t in trips.items() if not t.complete)
     return {
         "vehicles": len(trips),

@@ -32,7 +32,7 @@ def command(args: argparse.Namespace) -> int:
         v = scenario.vehicle(args.vid)
     except (KeyError, ConfigError):
         raise ConfigError(f"no vehicle {args.vid!r} in the scenario") from None
-    spec = AgentSpec(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps)
+    spec = AgentSpec.of(scenario, v.vid)
     epoch = args.wall_epoch if args.wall_epoch is not None else time.time()
     return main(AgentConfig(args.endpoint, args.run_id, spec, params.to_dict(),
                             args.realtime, epoch, allow_hostname=args.docker))

@@ -35,8 +35,7 @@ class InProcessResult:
 
 
 def agent_specs(scenario: Scenario) -> list[AgentSpec]:
-    return [AgentSpec(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps)
-            for v in scenario.vehicles]
+    return [AgentSpec.of(scenario, v.vid) for v in scenario.vehicles]
 
 
 def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",

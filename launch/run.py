@@ -318,7 +318,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
             # one after the other, each once the previous one is ready: twenty sessions
             # opening at once on two cores would only slow every one of them down
             for v in sc.vehicles:
-                spec = AgentSpec(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps)
+                spec = AgentSpec.of(sc, v.vid)
                 cfg = AgentConfig(router.endpoint, config.run_id, spec, params_dict,
                                   config.realtime, epoch)
                 p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{v.vid}")
@@ -401,7 +401,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
 def summarise_log(path: Path, price_point) -> dict:
     """The run summary from a log alone: its plans and metadata (``launch/logs.open_log``)
-    and its events (dropped messages, entry holds)."""
+    and its ``dropped`` events. A CAV's entry delay is read from its first plan (its actual
+    entry time) against the scenario's arrival time, in ``common/summary.py``."""
     from collections import Counter
 
     from signalfree.common.errors import LogError
@@ -410,7 +411,6 @@ def summarise_log(path: Path, price_point) -> dict:
     from signalfree.launch.logs import open_log
 
     dropped: Counter = Counter()
-    holds: dict[str, float] = {}
     with open_log(path) as run:
         if run.scenario is None or run.params is None:
             raise LogError(f"{path}: {run.metadata_note}")
@@ -427,11 +427,8 @@ def summarise_log(path: Path, price_point) -> dict:
                 continue
             if msg.event == "dropped":
                 dropped[str(msg.detail.get("reason", "dropped"))] += 1
-            elif msg.event == "entry_delayed":
-                holds[msg.vid] = float(msg.detail.get("hold_s", 0.0))
         summary = summarise(run.trips, run.params, price=price_point, scenario=run.scenario,
-                            dropped=Counter({k: v for k, v in dropped.items() if v}),
-                            entry_holds=holds)
+                            dropped=Counter({k: v for k, v in dropped.items() if v}))
         summary["log_truncated"] = run.truncated
     return summary
 

@@ -45,6 +45,7 @@ from signalfree.common.messages import (
     decode_message,
 )
 from signalfree.common.params import Params
+from signalfree.common.scenario import DEFAULT_ENTRY_MARGIN_S, Scenario
 from signalfree.vehicle_agent.controller import VehicleController
 from signalfree.vehicle_agent.mpc import LocalMpc
 from signalfree.vehicle_agent.neighbours import PredecessorTrack, build_bounds, entry_hold
@@ -57,8 +58,15 @@ class AgentSpec:
     vid: str
     vtype: str
     direction: str
-    admit_s: float  # admission time into the control zone [s]
+    admit_s: float  # scheduled admission into the control zone [s] (the entry rule may hold it)
     v0_mps: float
+    entry_margin_s: float = DEFAULT_ENTRY_MARGIN_S  # the scenario's margin over β(0) [s]
+
+    @classmethod
+    def of(cls, scenario: Scenario, vid: str) -> "AgentSpec":
+        """The spec of the scenario's vehicle ``vid`` (KeyError if none), with its margin."""
+        v = scenario.vehicle(vid)
+        return cls(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps, scenario.entry_margin_s)
 
 
 @dataclass
@@ -182,25 +190,22 @@ class AgentCore:
 
     # -- stepping ---------------------------------------------------------------------------
     def _settle_entry(self) -> bool:
-        """Decide the entry hold once the lane leader's state at admission is known."""
+        """Decide the entry once the lane leader's plans that decide it are known (the entry
+        rule, ``neighbours.entry_hold``); publish an ``entry_delayed`` event if it holds."""
         if self.entered:
             return True
         a = self.assign
-        leader = self._track(a.leader)
-        if self.realtime and leader is not None:
-            t_entry = entry_hold(leader, self.spec.admit_s, self.spec.v0_mps, self.p) \
-                if leader.ready_for(self.spec.admit_s) else None
-            if t_entry is None:
-                t_entry = self.spec.admit_s  # real time: check against what is known now
-        else:
-            t_entry = entry_hold(leader, self.spec.admit_s, self.spec.v0_mps, self.p)
-            if t_entry is None:
+        t_entry = entry_hold(self._track(a.leader), self.spec.admit_s, self.spec.v0_mps, self.p,
+                             margin_s=self.spec.entry_margin_s)
+        if t_entry is None:
+            if not self.realtime:
                 return False
+            t_entry = self.spec.admit_s  # real time: the leader's state is not known yet
         self.entered = True
         self.hold_s_applied = t_entry - self.spec.admit_s
         if self.hold_s_applied > 0:
             self.ctl.hold_entry(t_entry)
-            log.info("%s: entry held %.1f s behind %s", self.spec.vid, self.hold_s_applied,
+            log.info("%s: entry held %.3f s behind %s", self.spec.vid, self.hold_s_applied,
                      a.leader)
             self.bus.publish(self.keys.event(), EventMessage(
                 "entry_delayed", self.spec.vid, t_entry, self.spec.vid,

@@ -33,9 +33,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from signalfree.common.fits import VelocityFit
 from signalfree.common.messages import STATUS_EXIT, PlanMessage
 from signalfree.common.params import Params
 from signalfree.common.plant import VehicleState
+from signalfree.common.scenario import DEFAULT_ENTRY_MARGIN_S, entry_gap_s
 from signalfree.vehicle_agent.mpc import TimeBounds
 
 
@@ -173,7 +175,7 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
         TimeBounds(rear_t, rear_v, lat_exit, opp_entry, opp_exit), tuple(used))
 
 
-ENTRY_HOLD_STEP_S = 0.1  # resolution of the entry hold [s]
+_ENTRY_EPS_S = 1e-9  # [s] float slack of the Assumption 3 re-check (as scenario's _TIME_EPS_S)
 
 
 def safe_entry_gap_m(v_follower: float, v_leader: float, params: Params) -> float:
@@ -188,39 +190,50 @@ def safe_entry_gap_m(v_follower: float, v_leader: float, params: Params) -> floa
 
 
 def entry_hold(track: PredecessorTrack | None, t_sched_s: float, v0_mps: float,
-               params: Params) -> float | None:
-    """The admission time after the entry hold, or None while the leader's state is unknown.
+               params: Params, *, margin_s: float = DEFAULT_ENTRY_MARGIN_S,
+               fit: VelocityFit | None = None) -> float | None:
+    """The entry rule: when a CAV scheduled for ``t_sched_s`` enters, behind lane leader ``track``.
 
-    Assumption 3 at s = 0 is not enough once physics is true (MODEL-NOTES): a fast CAV behind a
-    crawling one cannot keep its gap. Like SUMO delaying an unsafe insertion, a CAV is held at
-    the control-zone boundary until its lane leader is at least ``safe_entry_gap_m`` ahead and
-    entered at least t_δ (plus the estimate margin) earlier, checked every 0.1 s of sim time on the leader's applied trajectory (so the result does not
-    depend on scheduling). The CAV keeps its place in the crossing order while held.
+    Returns the earliest t ≥ ``t_sched_s`` at which both hold on the leader's *applied*
+    trajectory, or None while the plans that decide it have not arrived (call again on the
+    next plan; in deterministic mode the answer then does not depend on scheduling):
+
+    1. Assumption 3: t − t_h(0) ≥ β(0) + ``margin_s``, with the leader's actual entry time and
+       speed and the same :func:`~signalfree.common.scenario.entry_gap_s` the scenario used
+       to schedule (so a leader that entered on schedule never binds it; one that was held
+       pushes its follower by what the schedule can no longer promise);
+    2. the physical gap: the leader's position, linear in time between its grid times, is at
+       least :func:`safe_entry_gap_m` (with its speed at its last grid point) ahead of s = 0.
+
+    No leader, a leader that exited, or one that vanished ``hold_s`` ago: no condition 2.
+    The answer is exact (no time grid); the search walks the leader's grid intervals once
+    each, so it is bounded by the leader's own plans and never capped.
     """
     if track is None:
         return t_sched_s
+    if not track.plans:
+        return t_sched_s if track.finished else None
     road = params.road
-    t = t_sched_s
-    for _ in range(100000):
-        if not track.ready_for(t):
-            return None
-        kbar = track.current_index(t)
-        if kbar is None:  # the leader's own entry is held past t: it must enter first
-            t = round(max(t + ENTRY_HOLD_STEP_S, track.plans[0].t), 9)
+    first = track.plans[0]
+    t_a3 = first.t + entry_gap_s(v0_mps, first.v, road, params.body.mass_kg, margin_s, fit)
+    # the float slack keeps an on-schedule leader from binding by a rounding error
+    t = t_sched_s if t_a3 <= t_sched_s + _ENTRY_EPS_S else t_a3
+    k = track.current_index(t)  # not None: t > t_h(0)
+    while True:
+        plan = track.plans[k]
+        gap_m = safe_entry_gap_m(v0_mps, plan.v, params)
+        if k + 1 < len(track.plans):
+            t0, t1 = plan.t, track.plans[k + 1].t
+            need = gap_m / road.ds_m - k  # fraction of the interval the leader must cover
+            if need <= 0.0:
+                return t
+            if need < 1.0 and t1 > t0:
+                return max(t, t0 + need * (t1 - t0))
+            t, k = max(t, t1), k + 1
             continue
-        if track.exited and kbar == len(track.plans) - 1:
-            return t
-        if track.vanished_at_s is not None and t >= track.vanished_at_s + track.hold_s:
-            return t
-        p0 = track.plans[kbar]
-        if kbar + 1 < len(track.plans):  # interpolate its position between grid points
-            t1 = track.plans[kbar + 1].t
-            frac = (t - p0.t) / (t1 - p0.t) if t1 > p0.t else 0.0
-        else:
-            frac = 0.0
-        s_leader = (kbar + frac) * road.ds_m
-        headway_ok = t >= track.plans[0].t + road.t_delta_s + params.solver.estimate_margin_s
-        if headway_ok and s_leader >= safe_entry_gap_m(v0_mps, p0.v, params):
-            return t
-        t = round(t + ENTRY_HOLD_STEP_S, 9)
-    return t
+        # k is the last plan known
+        if track.exited:
+            return max(t, plan.t)
+        if track.vanished_at_s is not None:  # stopped where last seen, then gone
+            return t if k * road.ds_m >= gap_m else max(t, track.vanished_at_s + track.hold_s)
+        return None
