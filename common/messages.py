@@ -227,6 +227,7 @@ class EventMessage(_Message):
     FIELDS: ClassVar[dict[str, Any]] = {
         "event": str, "vid": str, "t": float, "source": str, "detail": dict}
     event: str  # admitted | left | vanished | predecessor_vanished | dropped | entry_delayed
+    #           | entry_unchecked
     vid: str
     t: float  # sim time [s] (of the last message known from vid where it vanished)
     source: str  # who reports: "coordinator" or a vid

@@ -200,7 +200,14 @@ class AgentCore:
         if t_entry is None:
             if not self.realtime:
                 return False
-            t_entry = self.spec.admit_s  # real time: the leader's state is not known yet
+            # real time: the leader's plans that decide it are not here yet and the clock does
+            # not wait. Enter on schedule, and say so in the log.
+            t_entry = self.spec.admit_s
+            log.warning("%s: entry not checked against %s (its plans are not known yet)",
+                        self.spec.vid, a.leader)
+            self.bus.publish(self.keys.event(), EventMessage(
+                "entry_unchecked", self.spec.vid, t_entry, self.spec.vid,
+                {"leader": a.leader}).encode())
         self.entered = True
         self.hold_s_applied = t_entry - self.spec.admit_s
         if self.hold_s_applied > 0:
