@@ -242,7 +242,12 @@ class EntryConflict:
 
 def entry_gap_s(v_follower_mps: float, v_leader_mps: float, road: RoadParams, mass_kg: float,
                 margin_s: float = DEFAULT_ENTRY_MARGIN_S, fit: VelocityFit | None = None) -> float:
-    """Least t_i(0) − t_h(0): β(0) of eq. 8, with the MPC's f*(E_i(0)), plus ``margin_s``."""
+    """Least t_i(0) − t_h(0): β(0) of eq. 8, with the MPC's f*(E_i(0)), plus ``margin_s``.
+
+    The one Assumption 3 formula: :func:`_admit` schedules with it on the leader's scheduled
+    entry, and the agent's entry rule (``vehicle_agent/neighbours.entry_hold``) re-applies it
+    on the leader's actual entry, which is what guarantees it (``docs/scenarios.md``).
+    """
     if fit is None:
         fit = velocity_upper_fit(mass_kg, road.v_min_mps, road.v_max_mps)
     e_i = 0.5 * mass_kg * v_follower_mps**2
