@@ -11,9 +11,9 @@ from signalfree.common.bus import InMemoryBus
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import STATUS_EXIT, AssignMessage, EventMessage, PlanMessage
 from signalfree.common.params import Params
+from signalfree.common.prices import OCT_2022, price
 from signalfree.common.scenario import entry_gap_s, from_vehicles
 from signalfree.common.summary import summarise, trips_from_plans
-from signalfree.common.prices import OCT_2022, price
 from signalfree.vehicle_agent.agent import AgentCore, AgentSpec
 from signalfree.vehicle_agent.neighbours import PredecessorTrack, entry_hold, safe_entry_gap_m
 
@@ -187,7 +187,7 @@ def test_summary_entry_delay_is_first_plan_time_minus_arrival_whatever_caused_it
         {"arrival_s": 0.0, "v0_mps": 1.0, "direction": "N", "vtype": "cv"},
         {"arrival_s": 0.2, "v0_mps": 15.0, "direction": "N", "vtype": "cv"},
     ], ROAD, P.body)
-    v1, v2 = sc.vehicles
+    v2 = sc.vehicles[1]
     assert v2.delay_s > 0  # the schedule delayed it ...
     plans1, _ = leader_plans(0.0, [1.0] * (ROAD.exit_step + 1), vid="v01")
     entry = entry_hold(track_of(plans1), v2.admit_s, 15.0, P)

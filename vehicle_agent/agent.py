@@ -8,7 +8,9 @@ process (``signalfree.launch.inprocess``). Its life:
    itself (admission time and speed) to the coordinator.
 2. The coordinator's AssignMessage gives its crossing order and its predecessors h, q, p; the
    plans of those arrive relayed, history first.
-3. Each step k: when ``ready()`` — in deterministic mode, once every predecessor's plan current
+3. Before step 0, the entry rule (``neighbours.entry_hold``) decides when it enters, from its
+   lane leader's plans: it may hold the entry past ``admit_s`` (an ``entry_delayed`` event).
+4. Each step k: when ``ready()`` — in deterministic mode, once every predecessor's plan current
    at t_i(k) is known; in real-time mode, always — ``advance()`` builds the time bounds, solves
    the MPC, publishes the plan of step k (state at k, predictions from k), and applies the first
    input to the plant. At k = (L+S)/Δs it publishes its exit state (status ``exit``) and is done.
@@ -63,7 +65,7 @@ class AgentSpec:
     entry_margin_s: float = DEFAULT_ENTRY_MARGIN_S  # the scenario's margin over β(0) [s]
 
     @classmethod
-    def of(cls, scenario: Scenario, vid: str) -> "AgentSpec":
+    def of(cls, scenario: Scenario, vid: str) -> AgentSpec:
         """The spec of the scenario's vehicle ``vid`` (KeyError if none), with its margin."""
         v = scenario.vehicle(vid)
         return cls(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps, scenario.entry_margin_s)

@@ -18,12 +18,16 @@ was last seen for ``hold_s`` of sim time, then as gone: its time at every later 
 t_last + hold_s. The hold is a documented choice that keeps the follower safe and the run
 finite (``docs/models.md``).
 
+:func:`entry_hold` is the entry rule: when a CAV enters behind its lane leader, from the
+leader's track (``docs/run.md``, "Entry").
+
 Use::
 
     track = PredecessorTrack("v01", params)
     track.add(plan_message)
     if track.ready_for(state.t_s):
         bounds = build_bounds(state, params, leader=track, lateral=None, opposite=None)
+    t_entry = entry_hold(track, admit_s, v0_mps, params, margin_s=0.5)  # None: wait
 """
 
 from __future__ import annotations
