@@ -319,7 +319,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
             # one after the other, each once the previous one is ready: twenty sessions
             # opening at once on two cores would only slow every one of them down
             for v in sc.vehicles:
-                spec = AgentSpec(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps)
+                spec = AgentSpec.of(sc, v.vid)
                 cfg = AgentConfig(router.endpoint, config.run_id, spec, params_dict,
                                   config.realtime, epoch)
                 p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{v.vid}")

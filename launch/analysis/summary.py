@@ -32,9 +32,16 @@ def summarise(a: Assessment, *, dropped: Mapping[str, int] | None = None,
     """The run summary as a JSON-able dict (``signalfree run --json`` prints it)."""
     trips = a.trips
     solve = [ms for t in trips.values() for ms in t.solve_ms]
-    delayed = [{"vid": t.vid, "arrival_s": t.arrival_s, "entry_s": t.entry_s,
-                "entry_delay_s": t.entry_delay_s}
-               for t in a.travel.values() if t.entry_delay_s > 1e-9]
+    admit = {} if a.scenario is None else {v.vid: v.admit_s for v in a.scenario.vehicles}
+    delayed = []
+    for t in a.travel.values():
+        if t.entry_delay_s > 1e-9:
+            row = {"vid": t.vid, "arrival_s": t.arrival_s, "entry_s": t.entry_s,
+                   "entry_delay_s": t.entry_delay_s}
+            if t.vid in admit:  # its parts: the schedule's, and the entry rule's at run time
+                row["schedule_delay_s"] = admit[t.vid] - t.arrival_s
+                row["entry_hold_s"] = t.entry_s - admit[t.vid]
+            delayed.append(row)
     delayed.sort(key=lambda d: (d["arrival_s"], d["vid"]))
     whole = a.to_dict()
     return {
