@@ -24,6 +24,10 @@ Use::
         run.software()              # {"version": ..., "schema_version": ...} of the writer
         run.path                    # the Path opened
 
+    recorded_run_id(reader)         # the run id a log was recorded under
+    recorded_mode(reader)           # 'sim' or 'wall' (None if the log does not say)
+    split_topic("sf/r1/cav/v03/plan")   # ('r1', 'cav/v03/plan')
+
 Errors: a missing or unreadable file is a ``ConfigError``; a file that is not MCAP a
 ``NotALogError``; a log, or a plan message, of a newer message schema a
 ``SchemaVersionError`` (both ``LogError``).
@@ -48,7 +52,7 @@ from signalfree.common.errors import (
     MessageError,
     SchemaVersionError,
 )
-from signalfree.common.keys import vid_of
+from signalfree.common.keys import ROOT, vid_of
 from signalfree.common.messages import SCHEMA_VERSION, PlanMessage, decode_message
 from signalfree.common.params import Params, RoadParams
 from signalfree.common.recording import (
@@ -62,6 +66,7 @@ from signalfree.common.scenario import Scenario
 from signalfree.common.summary import Trip, trips_from_plans
 
 PLAN_SUFFIX = "plan"
+META_RECORDING = "recording"  # launch.recorder's record (run_id, mode); not imported: zenoh
 
 
 def plan_vid(topic: str) -> str | None:
@@ -190,3 +195,37 @@ def open_log(path: str | os.PathLike[str]) -> RunLog:
     except BaseException:
         reader.close()
         raise
+
+
+def split_topic(topic: str) -> tuple[str, str] | None:
+    """(run id, key without the run prefix) of ``sf/<run_id>/...``, else None."""
+    parts = topic.split("/", 2)
+    if len(parts) < 3 or parts[0] != ROOT or not parts[1] or not parts[2]:
+        return None
+    return parts[1], parts[2]
+
+
+def recorded_run_id(reader: LogReader) -> str:
+    """The run id the log was recorded under: the recorder's ``recording`` record, else the
+    one ``sf/<run_id>/`` prefix of its topics (LogError if there is none or several)."""
+    rid = reader.metadata().get(META_RECORDING, {}).get("run_id")
+    if rid:
+        return rid
+    ids = {s[0] for s in map(split_topic, reader.topics()) if s is not None}
+    if len(ids) != 1:
+        raise LogError(f"{reader.path}: cannot tell the run id of the log "
+                       f"(prefixes found: {sorted(ids) or 'none'})")
+    return ids.pop()
+
+
+def recorded_mode(reader: LogReader) -> str | None:
+    """The recorder's time mode (``sim`` or ``wall``; ``signalfree run --realtime`` records
+    ``wall``), from the ``recording`` or ``params`` record; None if neither says."""
+    md = reader.metadata()
+    mode = md.get(META_RECORDING, {}).get("mode")
+    if mode is None:
+        try:
+            mode = metadata_values(md.get(META_PARAMS, {})).get("mode")
+        except LogError:
+            mode = None
+    return mode if isinstance(mode, str) else None

@@ -1,13 +1,12 @@
-"""``signalfree replay``: re-publishing a log under a new run id, and ``replay --check``.
+"""``signalfree replay``: re-publishing a log under a new run id (``replay --check``:
+``test_log_check.py``).
 
 The replay runs over an InMemoryBus and over real Zenoh sessions on loopback (a router on a
-free 127.0.0.1 port, client sessions from ``common/zenoh_config``); the check re-solves the
-shared 6-CAV ``small_log`` (about 5 s per full check).
+free 127.0.0.1 port, client sessions from ``common/zenoh_config``).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import signal
@@ -19,21 +18,10 @@ import pytest
 
 from signalfree.common.bus import InMemoryBus, key_expr_regex
 from signalfree.common.keys import RunKeys
-from signalfree.common.messages import PlanMessage, decode_message
-from signalfree.common.recording import LogReader, LogWriter
+from signalfree.common.recording import LogReader
 from signalfree.launch import cli
-from signalfree.launch.log_replay import (
-    PLANT,
-    PRED,
-    SEQUENCE,
-    USED,
-    ReplayConfig,
-    StopFlag,
-    check_log,
-    main,
-    recorded_run_id,
-    replay,
-)
+from signalfree.launch.log_replay import ReplayConfig, StopFlag, main, replay
+from signalfree.launch.logs import recorded_run_id
 
 WAIT_S = 20.0  # the longest any wait for a message may take [s, wall]
 
@@ -47,33 +35,6 @@ def _collector(bus, keys):
     got: list[tuple[str, bytes]] = []
     bus.subscribe(keys.everything(), lambda key, payload: got.append((key, payload)))
     return got
-
-
-def _copy_with(src, dst, change):
-    """Write ``dst``: every metadata record and message of ``src``, with ``change(topic,
-    payload)`` -> new payload, or None to drop the message."""
-    with LogReader(src) as reader, LogWriter(dst, stamp=False) as writer:
-        for name, data in reader.metadata_records():
-            writer.add_metadata(name, data)
-        for rec in reader.messages():
-            payload = change(rec.topic, rec.payload)
-            if payload is not None:
-                writer.write(rec.topic, payload, rec.publish_time_ns, rec.log_time_ns)
-    return dst
-
-
-def _alter_plan(vid, k, **fields):
-    """A ``change`` for :func:`_copy_with` that rewrites one plan on ``vid``'s own plan key
-    (the relayed copies stay as they were)."""
-    def change(topic, payload):
-        if topic.endswith(f"/cav/{vid}/plan"):
-            msg = decode_message(payload)
-            if msg.k == k:
-                new = {name: (f(getattr(msg, name)) if callable(f) else f)
-                       for name, f in fields.items()}
-                return dataclasses.replace(msg, **new).encode()
-        return payload
-    return change
 
 
 # -- replay over the in-memory bus -------------------------------------------------------------
@@ -237,66 +198,8 @@ def test_ctrl_c_stops_a_looping_replay_cleanly(small_log):
     assert any(line.startswith("replay stopped:") for line in lines)
 
 
-# -- replay --check ----------------------------------------------------------------------------
-def test_check_an_untouched_log_re_verifies_every_step(small_log, capsys):
-    code = cli.main(["replay", "--check", str(small_log), "--json"])
-    report = json.loads(capsys.readouterr().out)
-    assert code == 0, report["mismatches"][:3]
-    assert report["ok"] and report["mismatch_count"] == 0 and report["mismatches"] == []
-    assert report["steps_checked"] == 6 * 80
-    assert report["vehicles"] == {f"v0{i}": 80 for i in range(1, 7)}
-    assert report["plans_by"] == "time"
-    # the same code on the same floats: not just within tolerance, identical
-    assert report["max_dt_s"] == 0.0 and report["max_de_rel"] == 0.0
-
-
-def test_check_reports_an_altered_prediction(small_log, tmp_path, capsys):
-    bad = _copy_with(small_log, tmp_path / "altered.mcap",
-                     _alter_plan("v03", 10, pred_E=lambda e: e[:5] + (e[5] + 1.0,) + e[6:]))
-    code = cli.main(["replay", "--check", str(bad)])
-    out = capsys.readouterr().out
-    assert code == 1
-    assert "MISMATCH v03 k=10 [pred]" in out
-    assert "FAILED" in out
-    report = check_log(bad, vehicles=["v03"])
-    first = report.mismatches[0]
-    assert (first.vid, first.k, first.kinds) == ("v03", 10, [PRED])
-    assert first.de_j == pytest.approx(1.0)
-    # k = 11 is warm-started from the altered plan, so it may differ too; nothing else does
-    assert {(m.vid, m.k) for m in report.mismatches} <= {("v03", 10), ("v03", 11)}
-
-
-def test_check_reports_an_altered_state_and_used_list(small_log, tmp_path):
-    def change(topic, payload):
-        payload = _alter_plan("v03", 20, fuel_g=lambda f: f + 1e-3)(topic, payload)
-        return _alter_plan("v03", 30, used=())(topic, payload)
-
-    bad = _copy_with(small_log, tmp_path / "altered2.mcap", change)
-    report = check_log(bad, vehicles=["v03"])
-    kinds = {m.k: m.kinds for m in report.mismatches}
-    assert PLANT in kinds[19]  # the plant from k = 19 does not reach the recorded k = 20
-    assert kinds[30] == [USED]
-    found = next(m for m in report.mismatches if m.k == 30)
-    assert found.used[0] == [] and found.used[1]
-
-
-def test_check_reports_a_missing_plan(small_log, tmp_path):
-    bad = _copy_with(small_log, tmp_path / "gap.mcap",
-                     lambda topic, payload: None if topic.endswith("/cav/v02/plan")
-                     and PlanMessage.decode(payload).k == 40 else payload)
-    report = check_log(bad, vehicles=["v02"])
-    assert [(m.k, m.kinds) for m in report.mismatches] == [(40, [SEQUENCE])]
-    assert report.vehicles == {"v02": 40}
-
-
-def test_check_unknown_vehicle_is_a_usage_error(small_log, capsys):
-    assert cli.main(["replay", "--check", str(small_log), "--vehicles", "v99"]) == 2
-    assert "v99" in capsys.readouterr().err
-
-
-def test_check_not_an_mcap_file(tmp_path, capsys):
+def test_replay_not_an_mcap_file(tmp_path, capsys):
     path = tmp_path / "notes.mcap"
     path.write_text("not a log\n")
-    assert cli.main(["replay", "--check", str(path)]) == 2
-    assert "NotALogError" in capsys.readouterr().err
     assert cli.main(["replay", str(path), "--rate", "0"]) == 2
+    assert "NotALogError" in capsys.readouterr().err
