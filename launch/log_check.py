@@ -261,12 +261,21 @@ def rerun_agent(spec: Any, params: Params, keys: RunKeys, inputs: Sequence[tuple
     return published, stopped, dict(core.stats.dropped)
 
 
+def _bits(v: Any) -> Any:
+    """``v`` with every float as its exact hex form: equal iff bit for bit (NaN, -0.0)."""
+    if isinstance(v, float):
+        return v.hex()
+    if isinstance(v, (list, tuple)):
+        return tuple(_bits(x) for x in v)
+    return v
+
+
 def _differences(a: PlanMessage, b: PlanMessage) -> dict[str, Any]:
     """Field -> how it differs, for the compared fields of recorded ``a`` and re-run ``b``."""
     out: dict[str, Any] = {}
     for name in COMPARED:
         x, y = getattr(a, name), getattr(b, name)
-        if x == y and not (isinstance(x, float) and math.isnan(x)):
+        if _bits(x) == _bits(y):
             continue
         if name in ("pred_t", "pred_E") and len(x) == len(y) and x:
             gaps = [abs(p - q) for p, q in zip(x, y, strict=True)]
