@@ -128,6 +128,14 @@ def parse_key(key: str) -> ParsedKey | None:
     return ParsedKey(run_id, None, _NODE_KINDS.get(tuple(rest)) if len(rest) == 2 else None)
 
 
+def split_topic(key: str) -> tuple[str, str] | None:
+    """(run id, the key without its run prefix) of ``sf/<run_id>/...``, else None."""
+    parts = key.split("/", 2)
+    if len(parts) < 3 or parts[0] != ROOT or not parts[1] or not parts[2]:
+        return None
+    return parts[1], parts[2]
+
+
 def vid_of(key: str) -> str | None:
     """The vehicle id in a ``sf/<run>/cav/<vid>/<kind>`` key, else None."""
     parsed = parse_key(key)

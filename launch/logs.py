@@ -27,6 +27,10 @@ kept), ``log.metadata_note`` (why scenario/params are None), ``log.start_ns`` /
 ``log.end_ns``, ``log.plan_topics``, ``log.software()``, ``log.dropped_counts()`` (dropped
 messages by reason, from the events), ``log.path``.
 
+    recorded_run_id(reader)         # the run id a log was recorded under
+    recorded_mode(reader)           # 'sim' or 'wall' (None if the log does not say)
+    split_topic("sf/r1/cav/v03/plan")   # ('r1', 'cav/v03/plan') (common/keys.py)
+
 Errors: a missing or unreadable file is a ``ConfigError``; a file that is not MCAP a
 ``NotALogError``; a log, or a plan message, of a newer message schema a
 ``SchemaVersionError`` (both ``LogError``).
@@ -53,7 +57,7 @@ from signalfree.common.errors import (
 )
 from collections import Counter
 
-from signalfree.common.keys import parse_key
+from signalfree.common.keys import parse_key, split_topic
 from signalfree.common.messages import SCHEMA_VERSION, EventMessage, PlanMessage, decode_message
 from signalfree.common.params import Params, RoadParams
 from signalfree.common.scenario import Scenario
@@ -71,6 +75,7 @@ from signalfree.launch.recording import (
 # one row per CAV and recorded step: the columns of RunLog.to_pandas()
 FRAME_COLUMNS = ("vid", "vtype", "direction", "order", "k", "s_m", "t_s", "v_mps", "soc",
                  "fuel_g", "elec_J", "status", "solve_ms", "relax_gap", "slack_s")
+META_RECORDING = "recording"  # launch.recorder's record (run_id, mode); not imported: zenoh
 
 
 def plan_vid(topic: str) -> str | None:
@@ -253,3 +258,29 @@ def open_log(path: str | os.PathLike[str]) -> RunLog:
     except BaseException:
         reader.close()
         raise
+
+
+def recorded_run_id(reader: LogReader) -> str:
+    """The run id the log was recorded under: the recorder's ``recording`` record, else the
+    one ``sf/<run_id>/`` prefix of its topics (LogError if there is none or several)."""
+    rid = reader.metadata().get(META_RECORDING, {}).get("run_id")
+    if rid:
+        return rid
+    ids = {s[0] for s in map(split_topic, reader.topics()) if s is not None}
+    if len(ids) != 1:
+        raise LogError(f"{reader.path}: cannot tell the run id of the log "
+                       f"(prefixes found: {sorted(ids) or 'none'})")
+    return ids.pop()
+
+
+def recorded_mode(reader: LogReader) -> str | None:
+    """The recorder's time mode (``sim`` or ``wall``; ``signalfree run --realtime`` records
+    ``wall``), from the ``recording`` or ``params`` record; None if neither says."""
+    md = reader.metadata()
+    mode = md.get(META_RECORDING, {}).get("mode")
+    if mode is None:
+        try:
+            mode = metadata_values(md.get(META_PARAMS, {})).get("mode")
+        except LogError:
+            mode = None
+    return mode if isinstance(mode, str) else None
