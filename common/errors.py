@@ -9,6 +9,7 @@ Every error this project raises on purpose derives from :class:`SignalfreeError`
     ├── LogError                        an MCAP log that cannot be used
     │   ├── NotALogError (ValueError)   not an MCAP file at all
     │   ├── SchemaVersionError          written by a newer schema than this software reads
+    │   │                               (also a MessageError: a message of a newer schema)
     │   └── MissingTopicError (KeyError)
     └── SolverError (RuntimeError)      a failure the control loop could not absorb (never raised
                                         out of the loop itself: see vehicle_agent.mpc)
@@ -52,7 +53,7 @@ class NotALogError(LogError, ValueError):
     """The file is not an MCAP file."""
 
 
-class SchemaVersionError(LogError):
+class SchemaVersionError(LogError, MessageError):
     """The log (or message) was written with a schema version newer than this software reads."""
 
 

@@ -5,6 +5,11 @@ Every message has ``encode() -> bytes`` and ``decode(bytes)``; ``decode`` raises
 of this schema (not msgpack, wrong schema version, missing or mistyped field). Receivers drop
 such a message with a logged warning and count it; nothing crashes.
 
+msgspec does the encoding and the type checks from the dataclasses' own annotations (an int is
+accepted where a float is expected, a list where a tuple is); ``__post_init__`` checks values
+against :mod:`~signalfree.common.vocabulary`, on construction and on decoding alike. Every field
+must be present on the wire, also those with a default.
+
 All quantities are SI: time [s], speed [m/s], kinetic energy [J], fuel [g], electric energy [J].
 ``docs/messages.md`` documents every topic, field and status value.
 
@@ -22,83 +27,45 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-import msgpack
+import msgspec
 
 from signalfree.common.errors import MessageError, SchemaVersionError
+from signalfree.common.vocabulary import DIRECTIONS, PLAN_STATUSES, VEHICLE_TYPES, PlanStatus
 
 SCHEMA_VERSION = 1
-DIRECTIONS = ("N", "S", "E", "W")  # direction of travel
-VEHICLE_TYPES = ("shev", "cv", "bev")
 
-# Plan statuses (docs/messages.md):
-STATUS_OPTIMAL = "optimal"  # solved; every constraint holds on the conservative time model
-STATUS_INACCURATE = "inaccurate"  # Clarabel stopped at reduced accuracy; plan used as is
-STATUS_SLACK = "slack"  # best plan violates a time lower bound by more than slack_tol_s
-STATUS_FALLBACK_TAIL = "fallback_tail"  # solve failed: the tail of the previous plan applied
-STATUS_FALLBACK_BRAKE = "fallback_brake"  # no usable plan: hard braking toward v_min
-STATUS_EXIT = "exit"  # the last message of a CAV, its state at L+S
-PLAN_STATUSES = (STATUS_OPTIMAL, STATUS_INACCURATE, STATUS_SLACK, STATUS_FALLBACK_TAIL,
-                 STATUS_FALLBACK_BRAKE, STATUS_EXIT)
+STATUS_OPTIMAL = PlanStatus.OPTIMAL  # the plan statuses, by their old names
+STATUS_INACCURATE = PlanStatus.INACCURATE
+STATUS_SLACK = PlanStatus.SLACK
+STATUS_FALLBACK_TAIL = PlanStatus.FALLBACK_TAIL
+STATUS_FALLBACK_BRAKE = PlanStatus.FALLBACK_BRAKE
+STATUS_EXIT = PlanStatus.EXIT
 
 
-def _check_type(cls_name: str, name: str, value: Any, kind: Any) -> Any:
-    if kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise MessageError(f"{cls_name}.{name}: expected a number, got {type(value).__name__}")
-        return float(value)
-    if kind == "float|None":
-        return None if value is None else _check_type(cls_name, name, value, float)
-    if kind == "str|None":
-        if value is not None and not isinstance(value, str):
-            raise MessageError(f"{cls_name}.{name}: expected a string or nil")
-        return value
-    if kind == "floats":
-        if not isinstance(value, (list, tuple)):
-            raise MessageError(f"{cls_name}.{name}: expected a list of numbers")
-        return tuple(_check_type(cls_name, name, v, float) for v in value)
-    if kind == "used":
-        if not isinstance(value, (list, tuple)):
-            raise MessageError(f"{cls_name}.{name}: expected a list of [vid, k]")
-        out = []
-        for item in value:
-            if (not isinstance(item, (list, tuple)) or len(item) != 2
-                    or not isinstance(item[0], str) or not isinstance(item[1], int)
-                    or isinstance(item[1], bool)):
-                raise MessageError(f"{cls_name}.{name}: expected a list of [vid, k]")
-            out.append((item[0], item[1]))
-        return tuple(out)
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise MessageError(f"{cls_name}.{name}: expected an integer, got {type(value).__name__}")
-        return value
-    if kind is str:
-        if not isinstance(value, str):
-            raise MessageError(f"{cls_name}.{name}: expected a string, got {type(value).__name__}")
-        return value
-    if kind is dict:
-        if not isinstance(value, dict):
-            raise MessageError(f"{cls_name}.{name}: expected a map")
-        return value
-    raise AssertionError(kind)  # pragma: no cover - a programming error in a field table
+def _enc_hook(obj: Any) -> Any:
+    # msgspec encodes exact builtins only; msgpack also took subclasses such as numpy.float64
+    for base in (float, int, str):
+        if isinstance(obj, base):
+            return base(obj)
+    raise TypeError(f"cannot encode a {type(obj).__name__} in a message")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+_DECODER = msgspec.msgpack.Decoder()
 
 
 class _Message:
-    """Shared encode/decode for the message dataclasses; each declares ``KIND`` and ``FIELDS``."""
+    """Shared encode/decode for the message dataclasses; each declares ``KIND``."""
 
     KIND: ClassVar[str]
-    FIELDS: ClassVar[dict[str, Any]]
+    FIELDS: ClassVar[tuple[str, ...]]  # every dataclass field: all required on the wire
 
     def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"kind": self.KIND, "schema": SCHEMA_VERSION}
-        for name in self.FIELDS:
-            value = getattr(self, name)
-            if isinstance(value, tuple):
-                value = [list(v) if isinstance(v, tuple) else v for v in value]
-            out[name] = value
-        return out
+        """The map that :meth:`encode` packs (tuples as lists)."""
+        return {"kind": self.KIND, "schema": SCHEMA_VERSION, **msgspec.to_builtins(self)}
 
     def encode(self) -> bytes:
-        return msgpack.packb(self.to_dict(), use_bin_type=True)
+        return _ENCODER.encode({"kind": self.KIND, "schema": SCHEMA_VERSION, **self.__dict__})
 
     @classmethod
     def from_dict(cls, data: Any):
@@ -115,10 +82,9 @@ class _Message:
         missing = [n for n in cls.FIELDS if n not in data]
         if missing:
             raise MessageError(f"{cls.__name__}: missing field(s) {', '.join(missing)}")
-        kwargs = {n: _check_type(cls.__name__, n, data[n], k) for n, k in cls.FIELDS.items()}
         try:
-            return cls(**kwargs)
-        except (TypeError, ValueError) as exc:
+            return msgspec.convert(data, cls)
+        except msgspec.ValidationError as exc:  # a mistyped field, or __post_init__'s ValueError
             raise MessageError(f"{cls.__name__}: {exc}") from exc
 
     @classmethod
@@ -128,8 +94,8 @@ class _Message:
 
 def _unpack(data: bytes) -> Any:
     try:
-        return msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises several unrelated types
+        return _DECODER.decode(data)
+    except (msgspec.DecodeError, TypeError) as exc:
         raise MessageError(f"not a msgpack message: {exc}") from exc
 
 
@@ -147,8 +113,6 @@ class AnnounceMessage(_Message):
     """Agent → coordinator: a CAV reaches the control zone (is admitted) at sim time ``t``."""
 
     KIND: ClassVar[str] = "announce"
-    FIELDS: ClassVar[dict[str, Any]] = {
-        "vid": str, "vtype": str, "direction": str, "t": float, "v": float, "pid": int}
     vid: str
     vtype: str
     direction: str
@@ -165,9 +129,6 @@ class AssignMessage(_Message):
     """Coordinator → agent: the identity (i, d_i) and whose plans it will be sent."""
 
     KIND: ClassVar[str] = "assign"
-    FIELDS: ClassVar[dict[str, Any]] = {
-        "vid": str, "order": int, "direction": str, "t": float,
-        "leader": "str|None", "lateral": "str|None", "opposite": "str|None"}
     vid: str
     order: int  # 1 = first to cross
     direction: str
@@ -187,11 +148,6 @@ class PlanMessage(_Message):
     """Agent → everyone: the state at step ``k`` and the optimal state sequence from there."""
 
     KIND: ClassVar[str] = "plan"
-    FIELDS: ClassVar[dict[str, Any]] = {
-        "vid": str, "order": int, "direction": str, "vtype": str, "k": int, "t": float,
-        "v": float, "fuel_g": float, "elec_J": float, "soc": "float|None", "pred_t": "floats",
-        "pred_E": "floats", "solve_ms": float, "status": str, "pid": int, "used": "used",
-        "relax_gap": float, "slack_s": float}
     vid: str
     order: int
     direction: str
@@ -205,7 +161,7 @@ class PlanMessage(_Message):
     pred_t: tuple[float, ...]  # planned times at k..k+N_p [s] (empty at exit)
     pred_E: tuple[float, ...]  # planned kinetic energies at k..k+N_p [J] (empty at exit)
     solve_ms: float  # wall time of this step's optimisation [ms] (not reproducible)
-    status: str
+    status: str  # a PlanStatus
     pid: int  # OS process that made the plan (not reproducible)
     used: tuple[tuple[str, int], ...] = field(default=())  # [vid, k] of each predecessor plan
     relax_gap: float = 0.0  # largest ζ·v̄_step − 1 over this plan (relaxation tightness)
@@ -224,13 +180,11 @@ class EventMessage(_Message):
     """Coordinator or agent → log: something happened (see docs/messages.md for ``event``)."""
 
     KIND: ClassVar[str] = "event"
-    FIELDS: ClassVar[dict[str, Any]] = {
-        "event": str, "vid": str, "t": float, "source": str, "detail": dict}
-    event: str  # admitted | left | vanished | predecessor_vanished | dropped | entry_delayed
+    event: str  # an EventName
     vid: str
     t: float  # sim time [s] (of the last message known from vid where it vanished)
     source: str  # who reports: "coordinator" or a vid
-    detail: dict = field(default_factory=dict)
+    detail: dict[str, Any] = field(default_factory=dict)
 
     def __hash__(self) -> int:  # detail is a dict
         return hash((self.event, self.vid, self.t, self.source))
@@ -238,6 +192,8 @@ class EventMessage(_Message):
 
 MESSAGE_TYPES: dict[str, type[_Message]] = {
     cls.KIND: cls for cls in (AnnounceMessage, AssignMessage, PlanMessage, EventMessage)}
+for _cls in MESSAGE_TYPES.values():
+    _cls.FIELDS = tuple(f.name for f in dataclasses.fields(_cls))
 
 
 def decode_message(data: bytes) -> _Message:
@@ -245,11 +201,12 @@ def decode_message(data: bytes) -> _Message:
     obj = _unpack(data)
     if not isinstance(obj, dict):
         raise MessageError("not a message map")
-    cls = MESSAGE_TYPES.get(obj.get("kind"))  # type: ignore[arg-type]
+    kind = obj.get("kind")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise MessageError(f"unknown message kind {obj.get('kind')!r}")
     return cls.from_dict(obj)
 
 
 def message_fields(cls: type[_Message]) -> list[str]:
-    return [f.name for f in dataclasses.fields(cls)]
+    return list(cls.FIELDS)

@@ -555,6 +555,8 @@ class LogReader:
         for rec in self.messages(topics):
             try:
                 msg = decode_message(rec.payload)
+            except SchemaVersionError:
+                raise  # a MessageError too, but never skipped
             except MessageError as exc:
                 if strict:
                     raise MessageError(f"{rec.topic} at {rec.log_time_ns} ns: {exc}") from exc
