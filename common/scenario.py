@@ -28,13 +28,13 @@ import bisect
 import copy
 import json
 import math
-import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+import tomli_w
 
 from signalfree.common.errors import ConfigError, UnknownKeyError
 from signalfree.common.fits import VelocityFit, velocity_upper_fit
@@ -532,64 +532,28 @@ def load_toml(path: str | Path, road: RoadParams | None = None,
                     param_overrides=dict(overrides))
 
 
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
-
-
-def _toml_key(key: str) -> str:
-    return key if _BARE_KEY.match(key) else json.dumps(key, ensure_ascii=False)
-
-
-def _toml_value(where: str, value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)  # shortest repr: tomllib reads back the same float
-    if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(where, v) for v in value) + "]"
-    raise ConfigError(f"{where}: cannot write {type(value).__name__} {value!r} to TOML")
-
-
-def _toml_table(lines: list[str], name: str, table: Mapping[str, Any]) -> None:
-    scalars = {k: v for k, v in table.items() if not isinstance(v, Mapping)}
-    tables = {k: v for k, v in table.items() if isinstance(v, Mapping)}
-    lines.append(f"\n[{name}]")
-    for k, v in scalars.items():
-        lines.append(f"{_toml_key(k)} = {_toml_value(name, v)}")
-    for k, v in tables.items():
-        _toml_table(lines, f"{name}.{_toml_key(k)}", v)
-
-
 def dump_toml(scenario: Scenario) -> str:
-    """The scenario as a scenario file with an explicit ``[[vehicle]]`` list.
+    """The scenario as a scenario file with an explicit ``vehicle`` list (tomli-w writes each
+    vehicle as an inline table where it fits on a line, else as a ``[[vehicle]]`` table).
 
     :func:`load_toml` of the text gives back the same vehicles (arrival, speed, direction,
     type, vid, and — by re-applying the same entry rule — the same admission times).
     """
-    lines = ["# signalfree scenario (explicit vehicle list; see docs/scenarios.md)"]
+    doc: dict[str, Any] = {}
     if scenario.seed is not None:
-        lines.append(f"seed = {scenario.seed}")
+        doc["seed"] = scenario.seed
     if scenario.rate_veh_h_lane is not None:
-        lines.append(f"rate_veh_h_lane = {_toml_value('rate', scenario.rate_veh_h_lane)}")
-    lines.append(f"fleet = {_toml_value('fleet', scenario.fleet)}")
-    lines.append(f"n_vehicles = {len(scenario.vehicles)}")
-    lines.append(f"entry_rule = {_toml_value('entry_rule', scenario.entry_rule)}")
-    lines.append(f"entry_margin_s = {_toml_value('entry_margin_s', scenario.entry_margin_s)}")
+        doc["rate_veh_h_lane"] = scenario.rate_veh_h_lane
+    doc |= {"fleet": scenario.fleet, "n_vehicles": len(scenario.vehicles),
+            "entry_rule": scenario.entry_rule, "entry_margin_s": scenario.entry_margin_s}
     # Arrival order, so that a reader sees the traffic as it came (the loader sorts anyway).
-    for v in sorted(scenario.vehicles, key=lambda v: v.arrival_s):
-        lines.append("\n[[vehicle]]")
-        lines.append(f"vid = {_toml_value('vid', v.vid)}")
-        lines.append(f"arrival_s = {_toml_value('arrival_s', v.arrival_s)}")
-        lines.append(f"v0_mps = {_toml_value('v0_mps', v.v0_mps)}")
-        lines.append(f"direction = {_toml_value('direction', v.direction)}")
-        lines.append(f"vtype = {_toml_value('vtype', v.vtype)}")
+    doc["vehicle"] = [{"vid": v.vid, "arrival_s": v.arrival_s, "v0_mps": v.v0_mps,
+                       "direction": v.direction, "vtype": v.vtype}
+                      for v in sorted(scenario.vehicles, key=lambda v: v.arrival_s)]
     if scenario.param_overrides:
-        _toml_table(lines, "params", scenario.param_overrides)
-    return "\n".join(lines) + "\n"
+        doc["params"] = scenario.param_overrides
+    try:
+        text = tomli_w.dumps(doc)
+    except TypeError as exc:  # a value TOML cannot hold, e.g. None in param_overrides
+        raise ConfigError(f"scenario: cannot write to TOML: {exc}") from exc
+    return "# signalfree scenario (explicit vehicle list; see docs/scenarios.md)\n" + text
