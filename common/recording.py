@@ -329,7 +329,12 @@ class _Scan:
 
 def _scan(f: io.BufferedReader, size: int) -> _Scan:
     """Read every complete record after the magic; stop at the footer or the first record
-    that does not fit in the file."""
+    that does not fit in the file.
+
+    Not mcap's StreamReader or NonSeekingReader: they recover the same from a cut file, but
+    their generator ends at the first corrupt record (a corrupt chunk, for NonSeekingReader),
+    losing every later chunk that this scan keeps, and they were 20 % slower here.
+    """
     f.seek(len(MAGIC))
     pos = len(MAGIC)
     channels: dict[int, str] = {}
