@@ -44,8 +44,9 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Mapping
 
 from signalfree.common.errors import ConfigError
-from signalfree.common.params import VEHICLE_TYPES, ShevParams, from_mapping
+from signalfree.common.params import ShevParams, from_mapping
 from signalfree.common.prices import PricePoint
+from signalfree.common.vocabulary import VEHICLE_TYPES
 
 J_PER_MWH = 3.6e9
 PENCE_PER_GBP = 100.0

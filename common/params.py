@@ -24,7 +24,6 @@ from typing import Any, Mapping, TypeVar, get_type_hints
 from signalfree.common.errors import ConfigError, UnknownKeyError
 
 G_MPS2 = 9.81  # gravitational acceleration [m/s^2]
-VEHICLE_TYPES = ("shev", "cv", "bev")
 
 T = TypeVar("T")
 

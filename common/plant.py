@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass, replace
 
 from signalfree.common.params import Params
+from signalfree.common.vocabulary import VEHICLE_TYPES
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,7 @@ class StepInfo:
 
 class Plant:
     def __init__(self, vtype: str, params: Params, substeps: int = 20) -> None:
-        if vtype not in ("shev", "cv", "bev"):
+        if vtype not in VEHICLE_TYPES:
             raise ValueError(f"unknown vehicle type {vtype!r}")
         self.vtype = vtype
         self.p = params

@@ -33,8 +33,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from signalfree.common.params import RoadParams
+from signalfree.common.vocabulary import DIRECTIONS
 
-DIRECTIONS = ("N", "S", "E", "W")
 _AXIS = {"N": 0, "S": 0, "E": 1, "W": 1}  # N/S opposite, E/W opposite, N/S ⟂ E/W
 
 VIOLATION_KINDS = ("rear_end", "lateral", "order", "non_finite")

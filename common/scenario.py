@@ -39,10 +39,10 @@ import tomli_w
 from signalfree.common.errors import ConfigError, UnknownKeyError
 from signalfree.common.fits import VelocityFit, velocity_upper_fit
 from signalfree.common.keys import check_id
-from signalfree.common.params import VEHICLE_TYPES, BodyParams, Params, RoadParams
+from signalfree.common.params import BodyParams, Params, RoadParams
+from signalfree.common.vocabulary import DIRECTIONS, VEHICLE_TYPES
 
 SCHEMA_VERSION = 1  # of Scenario.to_dict
-DIRECTIONS = ("N", "S", "E", "W")  # direction of travel (as in messages.DIRECTIONS)
 FLEETS = ("mixed", "cv", "shev", "bev")
 ENTRY_RULES = ("delay", "strict")
 DEFAULT_ENTRY_MARGIN_S = 0.5  # [s] margin added to β(0) between a CAV and its lane leader

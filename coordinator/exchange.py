@@ -71,6 +71,7 @@ from signalfree.common.messages import (
     EventMessage,
     PlanMessage,
 )
+from signalfree.common.vocabulary import DropReason, EventName
 
 log = logging.getLogger(__name__)
 
@@ -80,18 +81,18 @@ PERPENDICULAR: dict[str, tuple[str, str]] = {
 
 SOURCE = "coordinator"  # EventMessage.source of everything the coordinator reports
 
-# Drop reasons (also the keys of the coordinator's ``dropped`` counter).
-DROP_NOT_IN_ROSTER = "not_in_roster"
-DROP_ROSTER_TIME = "roster_time_mismatch"
-DROP_DUPLICATE_ANNOUNCE = "duplicate_announce"  # same vid, another pid
-DROP_CONFLICTING_ANNOUNCE = "conflicting_announce"  # same vid and pid, other content
-DROP_UNASSIGNED = "unassigned"
-DROP_WRONG_PID = "wrong_pid"
-DROP_IDENTITY = "identity_mismatch"  # plan's order/direction differ from the assignment
-DROP_DUPLICATE_K = "duplicate_k"
-DROP_OUT_OF_ORDER_K = "out_of_order_k"
-DROP_AFTER_EXIT = "after_exit"
-DROP_AFTER_VANISHED = "after_vanished"
+# Drop reasons (also the keys of the coordinator's ``dropped`` counter), by their old names.
+DROP_NOT_IN_ROSTER = DropReason.NOT_IN_ROSTER
+DROP_ROSTER_TIME = DropReason.ROSTER_TIME
+DROP_DUPLICATE_ANNOUNCE = DropReason.DUPLICATE_ANNOUNCE
+DROP_CONFLICTING_ANNOUNCE = DropReason.CONFLICTING_ANNOUNCE
+DROP_UNASSIGNED = DropReason.UNASSIGNED
+DROP_WRONG_PID = DropReason.WRONG_PID
+DROP_IDENTITY = DropReason.IDENTITY
+DROP_DUPLICATE_K = DropReason.DUPLICATE_K
+DROP_OUT_OF_ORDER_K = DropReason.OUT_OF_ORDER_K
+DROP_AFTER_EXIT = DropReason.AFTER_EXIT
+DROP_AFTER_VANISHED = DropReason.AFTER_VANISHED
 
 # Anomalies that are warned about and counted but do not drop anything.
 NOTE_EQUAL_TIMES = "equal_admission_times"  # Assumption 2 violated; tie broken by vid
@@ -435,7 +436,7 @@ class ExchangeBook:
                   "assigned": cav.assign is not None,
                   "order": cav.assign.order if cav.assign is not None else None,
                   "direction": cav.announce.direction}
-        event = EventMessage(event="vanished", vid=vid, t=t, source=SOURCE, detail=detail)
+        event = EventMessage(event=EventName.VANISHED, vid=vid, t=t, source=SOURCE, detail=detail)
         payload = event.encode()
         # Appended to I_vid so that a dependent assigned later still learns it.
         cav.history.append(payload)

@@ -46,20 +46,18 @@ from signalfree.common.messages import (
     PlanMessage,
     decode_message,
 )
+from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.coordinator.exchange import SOURCE, ExchangeBook
 
 log = logging.getLogger(__name__)
 
-# Drop reasons found before the books are consulted (the books add theirs: exchange.DROP_*).
-DROP_UNDECODABLE = "undecodable"  # not msgpack, not a message map, missing/mistyped field
-DROP_SCHEMA = "schema_version"  # a newer schema than this software reads
-DROP_WRONG_KIND = "wrong_kind"  # e.g. a plan on an announce key
-DROP_KEY_MISMATCH = "key_mismatch"  # the vid in the key is not the message's vid
-DROP_INTERNAL = "internal_error"  # a bug caught in a handler: logged with its traceback
-
-EVENT_LEFT = "left"
-EVENT_VANISHED = "vanished"
-EVENT_DROPPED = "dropped"
+# Drop reasons found before the books are consulted (the books add theirs: exchange.DROP_*),
+# by their old names.
+DROP_UNDECODABLE = DropReason.UNDECODABLE
+DROP_SCHEMA = DropReason.SCHEMA
+DROP_WRONG_KIND = DropReason.WRONG_KIND
+DROP_KEY_MISMATCH = DropReason.KEY_MISMATCH
+DROP_INTERNAL = DropReason.INTERNAL
 
 _LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
@@ -286,7 +284,7 @@ class Coordinator:
                     timer = self._timers.pop(plan.vid, None)
                     if timer is not None:
                         timer.cancel()
-                    self._event(EventMessage(event=EVENT_LEFT, vid=plan.vid, t=plan.t,
+                    self._event(EventMessage(event=EventName.LEFT, vid=plan.vid, t=plan.t,
                                              source=SOURCE, detail={"k": plan.k}))
         self._flush()
 
@@ -329,14 +327,14 @@ class Coordinator:
                             decision.event.detail.get("k"), decision.event.t,
                             ", ".join(decision.targets) or "nobody")
                 self._publish(self.keys.event(), decision.payload)
-                self._events[EVENT_VANISHED] = self._events.get(EVENT_VANISHED, 0) + 1
+                self._events[EventName.VANISHED] = self._events.get(EventName.VANISHED, 0) + 1
                 for target in decision.targets:
                     self._relay(target, decision.payload)
             else:
                 released = self._book.vanished_unannounced(vid)
                 if released is not None:
                     log.warning("%s vanished before announcing: taken off the roster", vid)
-                    self._event(EventMessage(event=EVENT_VANISHED, vid=vid, t=self._sim_now,
+                    self._event(EventMessage(event=EventName.VANISHED, vid=vid, t=self._sim_now,
                                              source=SOURCE,
                                              detail={"k": None, "plans": 0, "announced": False,
                                                      "assigned": False}))
@@ -372,7 +370,7 @@ class Coordinator:
             if t is None:
                 t = self._book.last_sim_time(vid) if vid else None
             self._event(EventMessage(
-                event=EVENT_DROPPED, vid=vid, t=self._sim_now if t is None else t,
+                event=EventName.DROPPED, vid=vid, t=self._sim_now if t is None else t,
                 source=SOURCE, detail={"reason": reason, "key": self.keys.strip(key),
                                        "detail": detail[:500]}))
 

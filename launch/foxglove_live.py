@@ -75,6 +75,7 @@ from signalfree.common.errors import ConfigError, MessageError, SignalfreeError
 from signalfree.common.keys import RunKeys, vid_of
 from signalfree.common.messages import STATUS_EXIT, PlanMessage, decode_message
 from signalfree.common.params import Params, RoadParams
+from signalfree.common.vocabulary import DIRECTIONS, VEHICLE_TYPES
 from signalfree.launch.log_foxglove import (
     FRAME,
     TOPIC_INTERSECTION,
@@ -99,8 +100,8 @@ STATE_SCHEMA: dict[str, Any] = {
     "type": "object",
     "properties": {
         "vid": {"type": "string"},
-        "vtype": {"type": "string", "enum": ["shev", "cv", "bev"]},
-        "direction": {"type": "string", "enum": ["N", "S", "E", "W"]},
+        "vtype": {"type": "string", "enum": list(VEHICLE_TYPES)},
+        "direction": {"type": "string", "enum": list(DIRECTIONS)},
         "order": {"type": "integer", "description": "crossing order, 1 = first"},
         "k": {"type": "integer", "description": "grid index"},
         "s_m": {"type": "number", "description": "travelled distance k·Δs [m]"},
@@ -207,7 +208,7 @@ def intersection_update(road: RoadParams, t_ns: int = 0) -> SceneUpdate:
               for i in range(n)]
     # Entry lines across each approach lane at s = 0 (distance L + S/2 from the centre).
     entries = []
-    for direction in ("N", "S", "E", "W"):
+    for direction in DIRECTIONS:
         x, y, yaw = lane_pose(direction, 0.0, road)
         dx, dy = -math.sin(yaw) * S / 4, math.cos(yaw) * S / 4  # across the lane
         entries += [(x - dx, y - dy), (x + dx, y + dy)]

@@ -35,9 +35,11 @@ import math
 import sys
 from typing import Any
 
+from signalfree.common.vocabulary import PlanStatus
+
 RELAX_GAP_TOL = 1e-3  # [1] ζ·v̄ − 1 above this: the relaxation is not tight
 SLACK_TOL_S = 1e-4  # [s] a time lower bound violated by more than this
-FALLBACK_STATUSES = ("fallback_tail", "fallback_brake")
+FALLBACK_STATUSES = (PlanStatus.FALLBACK_TAIL, PlanStatus.FALLBACK_BRAKE)
 UNITS = {"rear_end": "s", "speed_gap": "s", "lateral": "s", "order": "s", "non_finite": "samples",
          "opposite_order": "s", "speed_bounds": "m/s", "exit_speed": "m/s", "soc_bounds": "",
          "time_step": "(relative)", "missing_steps": "steps", "incomplete": "m",
@@ -58,7 +60,7 @@ def _plan_findings(run, ds_m: float) -> list:
 
     out = []
     for vid, plans in run.plans.items():
-        steps = [m for m in plans if m.status != "exit"]
+        steps = [m for m in plans if m.status != PlanStatus.EXIT]
         for kind, value, tol, text, unit in (
                 ("relax_gap", lambda m: m.relax_gap, RELAX_GAP_TOL, "relaxation not tight: "
                  "ζ·v̄ − 1", ""),

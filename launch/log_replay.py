@@ -113,6 +113,7 @@ from signalfree.common.recording import (
     metadata_values,
 )
 from signalfree.common.version import __version__
+from signalfree.common.vocabulary import EventName
 
 # Tolerances of --check (defaults). The re-solve runs the same code on the same floats, so an
 # untouched log made by this code agrees exactly (0 difference); the margin is for another
@@ -411,7 +412,7 @@ def _collect(reader: LogReader, keys: RunKeys) -> dict[str, _VehicleLog]:
                 v.relay.append(msg)
                 v.relay_log_ns.append(rec.log_time_ns)
         elif (rec.topic == keys.event() and isinstance(msg, EventMessage)
-              and msg.event == "predecessor_vanished" and msg.source == msg.vid):
+              and msg.event == EventName.PREDECESSOR_VANISHED and msg.source == msg.vid):
             hold = msg.detail.get("hold_s")
             if isinstance(hold, (int, float)) and not isinstance(hold, bool):
                 out.setdefault(msg.vid, _VehicleLog()).hold_s = float(hold)
@@ -478,7 +479,7 @@ def _check_vehicle(vid: str, vlog: _VehicleLog, params, tol: Tolerances,
                 track = tracks.get(msg.vid)
                 if track is not None:
                     track.add(msg)  # out of order: dropped, as the agent does
-            elif isinstance(msg, EventMessage) and msg.event == "vanished":
+            elif isinstance(msg, EventMessage) and msg.event == EventName.VANISHED:
                 track = tracks.get(msg.vid)
                 if track is not None:
                     track.mark_vanished()
@@ -499,7 +500,7 @@ def _check_vehicle(vid: str, vlog: _VehicleLog, params, tol: Tolerances,
                 continue
             if isinstance(msg, PlanMessage) and msg.k <= known.get(msg.vid, -1):
                 track.add(msg)
-            elif isinstance(msg, EventMessage) and msg.event == "vanished" and ns <= log_ns:
+            elif isinstance(msg, EventMessage) and msg.event == EventName.VANISHED and ns <= log_ns:
                 track.mark_vanished()
         short = sorted(v for v, k in known.items() if len(out[v].plans) != k + 1)
         if short:

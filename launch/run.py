@@ -407,6 +407,7 @@ def summarise_log(path: Path, price_point) -> dict:
     from signalfree.common.errors import LogError
     from signalfree.common.messages import EventMessage, MessageError, decode_message
     from signalfree.common.summary import summarise
+    from signalfree.common.vocabulary import EventName
     from signalfree.launch.logs import open_log
 
     dropped: Counter = Counter()
@@ -425,9 +426,9 @@ def summarise_log(path: Path, price_point) -> dict:
                 continue
             if not isinstance(msg, EventMessage):
                 continue
-            if msg.event == "dropped":
+            if msg.event == EventName.DROPPED:
                 dropped[str(msg.detail.get("reason", "dropped"))] += 1
-            elif msg.event == "entry_delayed":
+            elif msg.event == EventName.ENTRY_DELAYED:
                 holds[msg.vid] = float(msg.detail.get("hold_s", 0.0))
         summary = summarise(run.trips, run.params, price=price_point, scenario=run.scenario,
                             dropped=Counter({k: v for k, v in dropped.items() if v}),

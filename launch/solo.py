@@ -28,8 +28,9 @@ from pathlib import Path
 from typing import Any
 
 from signalfree.common.errors import ConfigError
-from signalfree.common.params import VEHICLE_TYPES, Params
+from signalfree.common.params import Params
 from signalfree.common.prices import OCT_2022
+from signalfree.common.vocabulary import VEHICLE_TYPES
 
 # Keys every --json object has (tests and scripts rely on them).
 JSON_KEYS = ("vtype", "v0", "travel_time_s", "fuel_g", "elec_J", "soc_start", "soc_end",

@@ -45,6 +45,7 @@ from signalfree.common.messages import (
     decode_message,
 )
 from signalfree.common.params import Params
+from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.vehicle_agent.controller import VehicleController
 from signalfree.vehicle_agent.mpc import LocalMpc
 from signalfree.vehicle_agent.neighbours import PredecessorTrack, build_bounds, entry_hold
@@ -125,16 +126,16 @@ class AgentCore:
         self.stats.dropped[reason] += 1
         log.warning("%s: dropped a message (%s): %s", self.spec.vid, reason, detail)
         self.bus.publish(self.keys.event(), EventMessage(
-            "dropped", self.spec.vid, self.ctl.state.t_s, self.spec.vid,
+            EventName.DROPPED, self.spec.vid, self.ctl.state.t_s, self.spec.vid,
             {"reason": reason, "detail": detail[:200]}).encode())
 
     def _on_assign(self, key: str, payload: bytes) -> None:
         try:
             msg = AssignMessage.decode(payload)
         except MessageError as exc:
-            return self._drop("undecodable", str(exc))
+            return self._drop(DropReason.UNDECODABLE, str(exc))
         if msg.vid != self.spec.vid:
-            return self._drop("wrong_vid", f"assign for {msg.vid}")
+            return self._drop(DropReason.WRONG_VID, f"assign for {msg.vid}")
         with self.changed:
             if self.assign is None:
                 self.assign = msg
@@ -151,7 +152,7 @@ class AgentCore:
         try:
             msg = decode_message(payload)
         except MessageError as exc:
-            return self._drop("undecodable", str(exc))
+            return self._drop(DropReason.UNDECODABLE, str(exc))
         with self.changed:
             if self.assign is None and isinstance(msg, (PlanMessage, EventMessage)):
                 self._early.append(msg)
@@ -164,10 +165,10 @@ class AgentCore:
         if isinstance(msg, PlanMessage):
             track = self.tracks.get(msg.vid)
             if track is None:
-                return self._drop("unexpected_sender", f"plan from {msg.vid}")
+                return self._drop(DropReason.UNEXPECTED_SENDER, f"plan from {msg.vid}")
             if not track.add(msg):
-                return self._drop("out_of_order", f"{msg.vid} k={msg.k}")
-        elif isinstance(msg, EventMessage) and msg.event == "vanished":
+                return self._drop(DropReason.OUT_OF_ORDER, f"{msg.vid} k={msg.k}")
+        elif isinstance(msg, EventMessage) and msg.event == EventName.VANISHED:
             track = self.tracks.get(msg.vid)
             if track is not None:
                 track.mark_vanished()
@@ -175,10 +176,10 @@ class AgentCore:
                 log.warning("%s: predecessor %s vanished; treating it as stopped at its "
                             "last position for %.1f s", self.spec.vid, msg.vid, self.hold_s)
                 self.bus.publish(self.keys.event(), EventMessage(
-                    "predecessor_vanished", self.spec.vid, self.ctl.state.t_s,
+                    EventName.PREDECESSOR_VANISHED, self.spec.vid, self.ctl.state.t_s,
                     self.spec.vid, {"predecessor": msg.vid, "hold_s": self.hold_s}).encode())
         else:
-            return self._drop("unexpected_kind", type(msg).__name__)
+            return self._drop(DropReason.UNEXPECTED_KIND, type(msg).__name__)
 
     # -- stepping ---------------------------------------------------------------------------
     def _settle_entry(self) -> bool:
@@ -203,7 +204,7 @@ class AgentCore:
             log.info("%s: entry held %.1f s behind %s", self.spec.vid, self.hold_s_applied,
                      a.leader)
             self.bus.publish(self.keys.event(), EventMessage(
-                "entry_delayed", self.spec.vid, t_entry, self.spec.vid,
+                EventName.ENTRY_DELAYED, self.spec.vid, t_entry, self.spec.vid,
                 {"scheduled_s": self.spec.admit_s, "hold_s": self.hold_s_applied,
                  "leader": a.leader}).encode())
         return True

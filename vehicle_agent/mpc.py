@@ -61,6 +61,7 @@ from signalfree.common.messages import (
 from signalfree.common.models import energy_step_coefficients, shev_a_soc_per_j
 from signalfree.common.params import Params
 from signalfree.common.plant import StepInput, VehicleState
+from signalfree.common.vocabulary import VEHICLE_TYPES
 
 KJ = 1e3  # J per kJ
 KN = 1e3  # N per kN
@@ -446,7 +447,7 @@ class LocalMpc:
     """
 
     def __init__(self, vtype: str, params: Params, *, fast: bool = True) -> None:
-        if vtype not in ("shev", "cv", "bev"):
+        if vtype not in VEHICLE_TYPES:
             raise ValueError(f"unknown vehicle type {vtype!r}")
         self.vtype = vtype
         self.p = params
@@ -480,7 +481,7 @@ class LocalMpc:
         also allows the tail fallback."""
         e = np.asarray(pred_energy_j, dtype=float)
         nan = np.full(self.N, np.nan)
-        self._prev = MpcResult("optimal", StepInput(0.0), np.full(e.size, np.nan), e, nan, 0.0,
+        self._prev = MpcResult(STATUS_OPTIMAL, StepInput(0.0), np.full(e.size, np.nan), e, nan, 0.0,
                                0.0, 0, 0, 0.0, 0.0, inputs)
         self._prev_k = k
 
@@ -615,7 +616,7 @@ class LocalMpc:
             status, x, iters, ms = self.path.solve()
             ok = status in ("Solved", "AlmostSolved") and x is not None and np.all(np.isfinite(x))
             vals = {k: self.path.value(v, x) for k, v in self._vars.items()} if ok else None
-            status = ("optimal" if status == "Solved" else "inaccurate") if ok else status
+            status = (STATUS_OPTIMAL if status == "Solved" else STATUS_INACCURATE) if ok else status
         else:
             status, vals, iters, ms = self._solve_plain()
         if vals is not None:
@@ -640,7 +641,7 @@ class LocalMpc:
         ms = (time.perf_counter() - t0) * 1e3
         if st in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
             vals = {k: np.asarray(v.value, dtype=float) for k, v in self._vars.items()}
-            return ("optimal" if st == cp.OPTIMAL else "inaccurate"), vals, iters, ms
+            return (STATUS_OPTIMAL if st == cp.OPTIMAL else STATUS_INACCURATE), vals, iters, ms
         return st, None, iters, ms
 
     def solve(self, state: VehicleState, bounds: TimeBounds | None = None) -> MpcResult:
@@ -716,7 +717,7 @@ class LocalMpc:
         slack = float(np.max(vals["sig"]))
         if slack > self.p.solver.slack_tol_s:
             status = STATUS_SLACK
-        elif status == "inaccurate":
+        elif status == STATUS_INACCURATE:
             status = STATUS_INACCURATE
         else:
             status = STATUS_OPTIMAL

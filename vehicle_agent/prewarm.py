@@ -17,6 +17,7 @@ import json
 import os
 
 from signalfree.common.params import Params
+from signalfree.common.vocabulary import VEHICLE_TYPES
 from signalfree.vehicle_agent.mpc import LocalMpc
 
 ENV_PARAMS = "SIGNALFREE_PREWARM_PARAMS"
@@ -31,7 +32,7 @@ def _build() -> None:
     if text is None:
         return
     _PARAMS = Params.from_dict(json.loads(text))
-    for vtype in ("shev", "cv", "bev"):
+    for vtype in VEHICLE_TYPES:
         _MPCS[vtype] = LocalMpc(vtype, _PARAMS)
 
 
