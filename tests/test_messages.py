@@ -174,3 +174,40 @@ def test_extra_fields_are_ignored() -> None:
 def test_messages_are_frozen() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         PLAN.k = 8  # type: ignore[misc]
+
+
+def test_a_newer_schema_is_also_a_message_error() -> None:
+    data = raw(PLAN)
+    data["schema"] = SCHEMA_VERSION + 1
+    with pytest.raises(MessageError):  # receivers that catch MessageError drop it too
+        decode_message(pack(data))
+
+
+@pytest.mark.parametrize("kind", [["plan"], {"a": 1}, 3, None])
+def test_a_kind_that_is_no_string_is_a_message_error(kind) -> None:
+    data = raw(PLAN)
+    data["kind"] = kind
+    with pytest.raises(MessageError, match="unknown message kind"):
+        decode_message(pack(data))
+
+
+def test_numpy_floats_encode_as_floats() -> None:
+    np = pytest.importorskip("numpy")
+    msg = dataclasses.replace(PLAN, t=np.float64(3.0), soc=np.float64(0.5))
+    assert raw(msg)["t"] == 3.0 and decode_message(msg.encode()) == msg
+
+
+def test_vocabulary_members_encode_as_their_strings() -> None:
+    from signalfree.common.vocabulary import Direction, EventName, PlanStatus
+
+    msg = dataclasses.replace(PLAN, status=PlanStatus.SLACK, direction=Direction.W)
+    assert msg.encode() == dataclasses.replace(PLAN, status="slack", direction="W").encode()
+    event = dataclasses.replace(EVENT, event=EventName.LEFT, detail={"reason": EventName.LEFT})
+    assert raw(event)["event"] == "left" and raw(event)["detail"] == {"reason": "left"}
+
+
+def test_a_mistyped_detail_key_is_a_message_error() -> None:
+    data = raw(EVENT)
+    data["detail"] = {1: "x"}
+    with pytest.raises(MessageError, match="detail"):
+        decode_message(pack(data))

@@ -376,3 +376,10 @@ def test_vehicle_spec_validation():
         Scenario(seed=1, rate_veh_h_lane=700, fleet="mixed",
                  vehicles=(VehicleSpec("b", "cv", "N", 0, 5, 2.0),
                            VehicleSpec("a", "cv", "S", 0, 5, 1.0)))
+
+
+def test_dump_toml_of_a_value_toml_cannot_hold_is_a_config_error():
+    sc = from_vehicles([{"arrival_s": 0.25, "v0_mps": 3.5, "direction": "S"}], fleet="bev",
+                       param_overrides={"road": {"t_delta_s": None}})
+    with pytest.raises(ConfigError, match="TOML"):
+        dump_toml(sc)
