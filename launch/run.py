@@ -13,7 +13,8 @@ fleet) deterministically and writes one MCAP log. The pieces:
    through liveliness tokens, never a sleep (agents announce themselves only once the
    coordinator's token is there, so none of them solves while the others are still starting).
 4. Agents exit after L+S; the recorder closes the log once every exit is recorded.
-5. The summary is computed from the log itself (``common/summary.py``) and printed; the exit
+5. The summary is computed from the log itself (``launch/analysis/summary.py``, on the log's
+   assessment) and printed; the exit
    code is 0, or 1 if the safety verdict found a violation (2: bad input, 3: other failure).
 
 Deterministic mode (default): the coordinator orders CAVs by the scenario's admission times
@@ -118,7 +119,7 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     out = args.out or Path(f"signalfree-{run_id}.mcap")
     if out.exists() and not args.overwrite:
         raise ConfigError(f"{out} exists (use --overwrite or another --out)")
-    from signalfree.common.prices import price
+    from signalfree.launch.analysis.prices import price
 
     price(args.price)  # an unknown period is a ConfigError now, not after the run
     return RunConfig(scenario, params, out, run_id, args.realtime, args.price, args.timeout,
@@ -146,7 +147,7 @@ def command(args: argparse.Namespace) -> int:
         return 0
     summary, code = main(config)
     summary.pop("_stats", None)  # raw measurements for the benchmark, not for the user
-    from signalfree.common.summary import format_summary
+    from signalfree.launch.analysis.summary import format_summary
 
     if args.json:
         print(json.dumps(summary, sort_keys=True))
@@ -266,8 +267,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
     from signalfree.common.errors import SignalfreeError
     from signalfree.common.keys import RunKeys
-    from signalfree.common.prices import price
-    from signalfree.common.run_metadata import params_record, scenario_record
+    from signalfree.launch.analysis.prices import price
+    from signalfree.launch.analysis.run_metadata import params_record, scenario_record
     from signalfree.common.zenoh_bus import ZenohBus, open_router
     from signalfree.common.zenoh_config import client_config
     from signalfree.coordinator.node import CoordinatorConfig
@@ -400,41 +401,17 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
 
 def summarise_log(path: Path, price_point) -> dict:
-    """The run summary from a log alone: its plans and metadata (``launch/logs.open_log``)
-    and its events (dropped messages, entry holds)."""
-    from collections import Counter
-
+    """The run summary from the log alone (``launch/logs.open_log``): its assessment (the
+    same verdict ``audit`` gives) and the dropped-message counts of its events."""
     from signalfree.common.errors import LogError
-    from signalfree.common.messages import EventMessage, MessageError, decode_message
-    from signalfree.common.summary import summarise
-    from signalfree.common.vocabulary import EventName
+    from signalfree.launch.analysis.summary import summarise
     from signalfree.launch.logs import open_log
 
-    dropped: Counter = Counter()
-    holds: dict[str, float] = {}
     with open_log(path) as run:
         if run.scenario is None or run.params is None:
             raise LogError(f"{path}: {run.metadata_note}")
-        dropped["undecodable_in_log"] = run.undecodable
-        for rec in run.reader.messages():
-            if not rec.topic.endswith("/event"):
-                continue
-            try:
-                msg = decode_message(rec.payload)
-            except MessageError:
-                dropped["undecodable_in_log"] += 1
-                continue
-            if not isinstance(msg, EventMessage):
-                continue
-            if msg.event == EventName.DROPPED:
-                dropped[str(msg.detail.get("reason", "dropped"))] += 1
-            elif msg.event == EventName.ENTRY_DELAYED:
-                holds[msg.vid] = float(msg.detail.get("hold_s", 0.0))
-        summary = summarise(run.trips, run.params, price=price_point, scenario=run.scenario,
-                            dropped=Counter({k: v for k, v in dropped.items() if v}),
-                            entry_holds=holds)
-        summary["log_truncated"] = run.truncated
-    return summary
+        return summarise(run.assessment(price_point), dropped=run.dropped_counts(),
+                         log_truncated=run.truncated)
 
 
 def _arm_kills(watch: _Watch, kill_after: dict, procs: dict) -> None:

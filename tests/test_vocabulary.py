@@ -6,7 +6,8 @@ from enum import StrEnum
 
 import pytest
 
-from signalfree.common import messages, params, safety, scenario, vocabulary
+from signalfree.common import messages, params, scenario, vocabulary
+from signalfree.launch.analysis import safety
 from signalfree.common.vocabulary import (
     DIRECTIONS,
     PLAN_STATUSES,

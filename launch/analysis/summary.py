@@ -1,0 +1,108 @@
+"""The summary ``signalfree run`` prints: the run's assessment plus what the run itself counted.
+
+The verdict, travel times and costs are the assessment's (``assessment.py``), the same that
+``audit`` and the other log commands report; the summary adds solve statistics, plan
+statuses, relaxation tightness and the dropped-message counts from the run's events.
+
+Use::
+
+    from signalfree.launch import open_log
+    with open_log("run.mcap") as log:
+        s = summarise(log.assessment(price("2022-10")), dropped=log.dropped_counts(),
+                      log_truncated=log.truncated)
+    print(format_summary(s))        # or json.dumps(s): every value is JSON-able
+"""
+
+from __future__ import annotations
+
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+from signalfree.launch.analysis.assessment import Assessment, status_counts
+
+
+def _percentile(values: Iterable[float], q: float) -> float:
+    arr = np.asarray(list(values), dtype=float)
+    return float(np.percentile(arr, q)) if arr.size else 0.0
+
+
+def summarise(a: Assessment, *, dropped: Mapping[str, int] | None = None,
+              log_truncated: bool = False) -> dict[str, Any]:
+    """The run summary as a JSON-able dict (``signalfree run --json`` prints it)."""
+    trips = a.trips
+    solve = [ms for t in trips.values() for ms in t.solve_ms]
+    delayed = [{"vid": t.vid, "arrival_s": t.arrival_s, "entry_s": t.entry_s,
+                "entry_delay_s": t.entry_delay_s}
+               for t in a.travel.values() if t.entry_delay_s > 1e-9]
+    delayed.sort(key=lambda d: (d["arrival_s"], d["vid"]))
+    whole = a.to_dict()
+    return {
+        "vehicles": len(trips),
+        "completed": len(a.travel),
+        "incomplete": list(a.incomplete),
+        "missing": list(a.missing),
+        "mean_travel_time_s": whole["mean_travel_time_s"],
+        "mean_entry_delay_s": whole["mean_entry_delay_s"],
+        "mean_control_zone_s": whole["mean_control_zone_s"],
+        "price_period": None if a.price is None else a.price.period,
+        "by_type": whole["by_type"],
+        "solve_ms_p50": _percentile(solve, 50),
+        "solve_ms_p99": _percentile(solve, 99),
+        "status_counts": status_counts(trips),
+        "max_relax_gap": max((t.max_relax_gap for t in trips.values()), default=0.0),
+        "max_slack_s": max((t.max_slack_s for t in trips.values()), default=0.0),
+        "max_step_time_error_s": max((t.max_step_time_error_s for t in trips.values()),
+                                     default=0.0),
+        "delayed_entries": delayed,
+        "dropped_messages": dict(sorted((dropped or {}).items())),
+        "processes": len({p for t in trips.values() for p in t.pids}),
+        "log_truncated": log_truncated,
+        "safety": whole["verdict"],
+    }
+
+
+def _num(value: float | None, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def format_summary(s: Mapping[str, Any]) -> str:
+    """The human-readable form of :func:`summarise`."""
+    head = f"vehicles: {s['vehicles']}, completed {s['completed']}"
+    if s["incomplete"]:
+        head += f"  (incomplete: {', '.join(s['incomplete'])})"
+    if s.get("missing"):
+        head += f"  (no plan: {', '.join(s['missing'])})"
+    lines = [head,
+             f"mean travel time: {_num(s['mean_travel_time_s'], '.2f')} s = entry delay "
+             f"{_num(s['mean_entry_delay_s'], '.2f')} s + control zone "
+             f"{_num(s['mean_control_zone_s'], '.2f')} s (arrival to exit, completed trips)",
+             f"cost at {s['price_period']} prices:"]
+    for vtype, row in s["by_type"].items():
+        extra = (f" (SOC-corrected {_num(row['mean_cost_soc_corrected_pence'], '.2f')} p)"
+                 if vtype == "shev" else "")
+        elec = None if row["mean_elec_J"] is None else row["mean_elec_J"] / 1e3
+        lines.append(f"  {vtype:4}  n={row['n']:2d}  travel "
+                     f"{_num(row['mean_travel_time_s'], '6.2f')} s  "
+                     f"fuel {_num(row['mean_fuel_g'], '6.2f')} g  elec {_num(elec, '8.1f')} kJ"
+                     f"  cost {_num(row['mean_cost_pence'], '6.2f')} p{extra}")
+    lines.append(f"solve: p50 {s['solve_ms_p50']:.2f} ms, p99 {s['solve_ms_p99']:.2f} ms; "
+                 f"statuses {s['status_counts']}")
+    lines.append(f"relaxation tightness: max ζ·v − 1 = {s['max_relax_gap']:.2e}; "
+                 f"max time-bound slack {s['max_slack_s']:.2e} s; largest planned − applied "
+                 f"step time {s['max_step_time_error_s']:.2e} s")
+    d = s["delayed_entries"]
+    lines.append(f"delayed entries: {len(d)}" + ("" if not d else " (" + ", ".join(
+        f"{e['vid']} +{e['entry_delay_s']:.2f} s" for e in d) + ")"))
+    dropped = s["dropped_messages"]
+    lines.append(f"dropped messages: {sum(dropped.values()) if dropped else 0}"
+                 + (f" {dropped}" if dropped else ""))
+    if s.get("log_truncated"):
+        lines.append("log: TRUNCATED (the recorder did not close it; see `signalfree recover`)")
+    safety = s["safety"]
+    verdict = "SAFE" if safety.get("ok") else "UNSAFE"
+    lines.append(f"safety verdict: {verdict} ({len(safety.get('violations', []))} violations, "
+                 f"{len(safety.get('warnings', []))} warnings)")
+    for v in safety.get("violations", [])[:10]:
+        lines.append(f"  ! {v.get('message', v)}")
+    return "\n".join(lines)
