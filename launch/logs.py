@@ -61,6 +61,7 @@ from signalfree.common.keys import parse_key, split_topic
 from signalfree.common.messages import SCHEMA_VERSION, EventMessage, PlanMessage, decode_message
 from signalfree.common.params import Params, RoadParams
 from signalfree.common.scenario import Scenario
+from signalfree.common.vocabulary import EventName
 from signalfree.launch.analysis.assessment import Assessment, assess
 from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
 from signalfree.launch.analysis.run_metadata import load_run
@@ -133,7 +134,7 @@ class RunLog:
         own undecodable payloads as ``undecodable_in_log``."""
         counts: Counter = Counter()
         for ev in self.events:
-            if ev.event == "dropped":
+            if ev.event == EventName.DROPPED:
                 counts[str(ev.detail.get("reason", "dropped"))] += 1
         counts["undecodable_in_log"] += self.undecodable + self.undecodable_events
         return {k: v for k, v in sorted(counts.items()) if v}

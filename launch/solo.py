@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from signalfree.common.errors import ConfigError
-from signalfree.common.params import VEHICLE_TYPES, Params
+from signalfree.common.params import Params
+from signalfree.common.vocabulary import VEHICLE_TYPES
 from signalfree.launch.analysis.prices import OCT_2022
 
 # Keys every --json object has (tests and scripts rely on them).

@@ -54,9 +54,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from signalfree.common.errors import ConfigError
-from signalfree.common.messages import STATUS_FALLBACK_BRAKE, STATUS_FALLBACK_TAIL, PlanMessage
+from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
+from signalfree.common.vocabulary import PlanStatus
 from signalfree.launch.analysis.cost import (
     CostModel,
     FleetCost,
@@ -69,7 +70,7 @@ from signalfree.launch.analysis.prices import PricePoint
 from signalfree.launch.analysis.safety import UNITS, Finding, Verdict, check
 from signalfree.launch.analysis.trips import Trip, trips_from_plans
 
-FALLBACK_STATUSES = (STATUS_FALLBACK_TAIL, STATUS_FALLBACK_BRAKE)
+FALLBACK_STATUSES = (PlanStatus.FALLBACK_TAIL, PlanStatus.FALLBACK_BRAKE)
 ASSESSMENT_UNITS = {"unchecked": "", "relax_gap": "", "slack": "s", "fallback": "steps",
                     "no_plans": "", "not_in_scenario": "", "undecodable": "messages",
                     "duplicate_plans": "messages", "cost": ""}
@@ -212,7 +213,7 @@ def _plan_findings(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Pa
              ("slack", lambda m: m.slack_s, params.solver.slack_tol_s,
               "time lower bound violated by", " s"))
     for vid, plans in plans_by_vid.items():
-        steps = [m for m in plans if m.status not in ("exit",)]
+        steps = [m for m in plans if m.status != PlanStatus.EXIT]
         for kind, value, tol, text, unit in rules:
             bad = [m for m in steps if not value(m) <= tol]  # NaN counts as bad
             if not bad:

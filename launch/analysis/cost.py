@@ -44,7 +44,8 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Mapping
 
 from signalfree.common.errors import ConfigError
-from signalfree.common.params import VEHICLE_TYPES, ShevParams, from_mapping
+from signalfree.common.params import ShevParams, from_mapping
+from signalfree.common.vocabulary import VEHICLE_TYPES
 from signalfree.launch.analysis.prices import PricePoint
 
 J_PER_MWH = 3.6e9
