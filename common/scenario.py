@@ -2,7 +2,9 @@
 
 A :class:`Scenario` is a tuple of :class:`VehicleSpec` sorted by admission time, plus how it
 was made. Make one by sampling (:func:`generate`, :func:`paper_default`), from a list of
-vehicles (:func:`from_vehicles`), or from a TOML file (:func:`load_toml`); write one back with
+vehicles (:func:`from_vehicles`), or from a TOML file (:func:`read_toml` reads it into a
+:class:`ScenarioFile`, whose ``build(road, body)`` samples or admits its traffic once the caller
+has decided the parameters; :func:`load_toml` does both with the file's own); write one back with
 :func:`dump_toml`; store it as JSON-able metadata with ``to_dict`` / ``from_dict``.
 ``docs/scenarios.md`` describes the sampling, the entry rule and the file format.
 
@@ -14,7 +16,9 @@ Use::
     for v in sc.vehicles:                         # admission order: v01, v02, ...
         v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps
     sc.delayed()                                  # [(vid, delay_s), ...] for delayed entries
-    sc = load_toml("examples/scenario.toml")      # road/body from the file's [params]
+    f = read_toml("examples/scenario.toml")       # checked, not sampled: f.traffic, f.params
+    sc = f.build(p.road, p.body)                  # with the final parameters
+    sc = load_toml("examples/scenario.toml")      # road/body from the file's [params] alone
 
 The entry rule ("delay", the default) admits each CAV, in arrival order, at the earliest time
 ≥ its arrival at which Assumption 2 (distinct entry times, ≥ 1 ms apart) and Assumption 3 (the
@@ -454,16 +458,64 @@ def from_vehicles(vehicles: Sequence[Mapping[str, Any]], road: RoadParams | None
 
 # ----------------------------------------------------------------------------- TOML
 
-def load_toml(path: str | Path, road: RoadParams | None = None,
-              body: BodyParams | None = None) -> Scenario:
-    """Read a scenario file (format: ``docs/scenarios.md``, example ``examples/scenario.toml``).
+# The traffic keys of a scenario file and what they are without one (the paper's scenario).
+TRAFFIC_DEFAULTS: Mapping[str, Any] = {
+    "n_vehicles": 20, "rate_veh_h_lane": 700.0, "seed": 1, "fleet": "mixed",
+    "entry_rule": "delay", "entry_margin_s": DEFAULT_ENTRY_MARGIN_S}
 
-    Without an explicit ``[[vehicle]]`` list the file's ``seed``, ``rate_veh_h_lane``,
-    ``fleet``, ``n_vehicles`` (defaults 1, 700, "mixed", 20) drive :func:`generate`. The
-    optional ``[params]`` table is returned untouched as ``param_overrides``; when ``road`` or
-    ``body`` is None it is taken from ``Params.from_dict(param_overrides)``, so the file's own
-    overrides shape the traffic (speed range, t_δ, mass). Unknown keys raise
-    :class:`UnknownKeyError`, other bad content :class:`ConfigError`, both naming the file.
+
+@dataclass(frozen=True)
+class ScenarioFile:
+    """A scenario file as read by :func:`read_toml`: its traffic, not yet sampled or admitted.
+
+    ``traffic`` holds the traffic keys the file gives (checked; a subset of
+    :data:`TRAFFIC_DEFAULTS`), ``vehicles`` its ``[[vehicle]]`` tables (None: sampled) and
+    ``params`` its ``[params]`` table, untouched: the caller decides the final parameters
+    (``launch/configuration.py`` merges them with ``--params`` and the CLI) and only then calls
+    :meth:`build` with them, so the file's own road and body shape its traffic.
+    """
+
+    path: Path
+    traffic: Mapping[str, Any]
+    vehicles: tuple[Mapping[str, Any], ...] | None
+    params: Mapping[str, Any]
+
+    @property
+    def where(self) -> str:
+        return f"scenario file {self.path}"
+
+    def build(self, road: RoadParams, body: BodyParams) -> Scenario:
+        """Sample the traffic (or admit the explicit list) with the final road and body."""
+        t = self.traffic
+        overrides = copy.deepcopy(dict(self.params))
+        if self.vehicles is not None:
+            return from_vehicles(
+                self.vehicles, road, body, fleet=t.get("fleet"),
+                entry_rule=t.get("entry_rule", TRAFFIC_DEFAULTS["entry_rule"]),
+                entry_margin_s=t.get("entry_margin_s", TRAFFIC_DEFAULTS["entry_margin_s"]),
+                seed=t.get("seed"), rate_veh_h_lane=t.get("rate_veh_h_lane"),
+                param_overrides=overrides, where=self.where)
+        s = {**TRAFFIC_DEFAULTS, **t}
+        try:
+            sc = generate(s["n_vehicles"], s["rate_veh_h_lane"], seed=s["seed"],
+                          fleet=s["fleet"], road=road, body=body, entry_rule=s["entry_rule"],
+                          entry_margin_s=s["entry_margin_s"])
+        except ConfigError as exc:
+            raise ConfigError(f"{self.where}: {exc}") from exc
+        return Scenario(seed=sc.seed, rate_veh_h_lane=sc.rate_veh_h_lane, fleet=sc.fleet,
+                        vehicles=sc.vehicles, entry_rule=sc.entry_rule,
+                        entry_margin_s=sc.entry_margin_s, source="generated",
+                        param_overrides=overrides)
+
+
+def read_toml(path: str | Path) -> ScenarioFile:
+    """Read and check a scenario file (format: ``docs/scenarios.md``, example
+    ``examples/scenario.toml``) without sampling it: see :class:`ScenarioFile`.
+
+    Unknown top-level or ``[[vehicle]]`` keys raise :class:`UnknownKeyError`, other bad content
+    :class:`ConfigError`, both naming the file; the vehicles' values are checked by
+    :meth:`ScenarioFile.build` (their speed range is the road's) and the ``[params]`` keys by
+    whoever builds the parameters.
     """
     path = Path(path)
     try:
@@ -472,64 +524,64 @@ def load_toml(path: str | Path, road: RoadParams | None = None,
     except FileNotFoundError as exc:
         raise ConfigError(f"scenario file not found: {path}") from exc
     except OSError as exc:
-        raise ConfigError(f"cannot read scenario file {path}: {exc}") from exc
+        raise ConfigError(f"cannot read scenario file {path}: {exc.strerror or exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     where = f"scenario file {path}"
     _reject_unknown(where, data, _TOP_KEYS)
 
-    overrides = data.get("params", {})
-    if not isinstance(overrides, dict):
+    params = data.get("params", {})
+    if not isinstance(params, dict):
         raise ConfigError(f"{where}: [params] must be a table")
+    traffic: dict[str, Any] = {}
+    if "entry_rule" in data:
+        traffic["entry_rule"] = _choice(f"{where}: entry_rule", data["entry_rule"], ENTRY_RULES)
+    if "entry_margin_s" in data:
+        traffic["entry_margin_s"] = _number(f"{where}: entry_margin_s", data["entry_margin_s"],
+                                            minimum=0)
+    if "fleet" in data:
+        traffic["fleet"] = _choice(f"{where}: fleet", data["fleet"], FLEETS)
+    if "seed" in data:
+        traffic["seed"] = _integer(f"{where}: seed", data["seed"], 0)
+    if "rate_veh_h_lane" in data:
+        traffic["rate_veh_h_lane"] = _number(f"{where}: rate_veh_h_lane",
+                                             data["rate_veh_h_lane"], minimum=0, strict_min=True)
+    if "n_vehicles" in data:
+        traffic["n_vehicles"] = _integer(f"{where}: n_vehicles", data["n_vehicles"], 1)
+
+    vehicles = None
+    if "vehicle" in data:
+        listed = data["vehicle"]
+        if not isinstance(listed, list) or not all(isinstance(v, dict) for v in listed):
+            raise ConfigError(f"{where}: 'vehicle' must be an array of tables ([[vehicle]])")
+        n = traffic.get("n_vehicles")
+        if n is not None and n != len(listed):
+            raise ConfigError(
+                f"{where}: n_vehicles = {n} but the file lists {len(listed)} vehicles")
+        vehicles = tuple(listed)
+    return ScenarioFile(path=path, traffic=traffic, vehicles=vehicles, params=params)
+
+
+def load_toml(path: str | Path, road: RoadParams | None = None,
+              body: BodyParams | None = None) -> Scenario:
+    """:func:`read_toml` then :meth:`ScenarioFile.build`: the file's traffic on its own.
+
+    ``road`` and ``body`` default to the file's ``[params]`` over the defaults — what
+    ``signalfree run --scenario FILE`` gives without ``--params`` or ``--set``. The commands
+    go through ``launch/configuration.py``, which merges those too before sampling.
+    """
+    scenario_file = read_toml(path)
     if road is None or body is None:
+        where = scenario_file.where
         try:
-            p = Params.from_dict(overrides)
+            p = Params.from_dict(scenario_file.params)
         except UnknownKeyError as exc:
-            raise UnknownKeyError(f"{where}: {exc.where}", exc.unknown, exc.known) from exc
+            raise UnknownKeyError(f"{exc.where} of {where}", exc.unknown, exc.known) from exc
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from exc
         road = road or p.road
         body = body or p.body
-
-    def get(key: str, default: Any) -> Any:
-        return data.get(key, default)
-
-    entry_rule = _choice(f"{where}: entry_rule", get("entry_rule", "delay"), ENTRY_RULES)
-    margin = _number(f"{where}: entry_margin_s", get("entry_margin_s", DEFAULT_ENTRY_MARGIN_S),
-                     minimum=0)
-    fleet = get("fleet", None)
-    if fleet is not None:
-        _choice(f"{where}: fleet", fleet, FLEETS)
-    seed = get("seed", None)
-    if seed is not None:
-        _integer(f"{where}: seed", seed, 0)
-    rate = get("rate_veh_h_lane", None)
-    if rate is not None:
-        rate = _number(f"{where}: rate_veh_h_lane", rate, minimum=0, strict_min=True)
-    n = get("n_vehicles", None)
-    if n is not None:
-        _integer(f"{where}: n_vehicles", n, 1)
-
-    if "vehicle" in data:
-        vehicles = data["vehicle"]
-        if not isinstance(vehicles, list) or not all(isinstance(v, dict) for v in vehicles):
-            raise ConfigError(f"{where}: 'vehicle' must be an array of tables ([[vehicle]])")
-        if n is not None and n != len(vehicles):
-            raise ConfigError(
-                f"{where}: n_vehicles = {n} but the file lists {len(vehicles)} vehicles")
-        return from_vehicles(vehicles, road, body, fleet=fleet, entry_rule=entry_rule,
-                             entry_margin_s=margin, seed=seed, rate_veh_h_lane=rate,
-                             param_overrides=overrides, where=where)
-    try:
-        sc = generate(20 if n is None else n, 700.0 if rate is None else rate,
-                      seed=1 if seed is None else seed, fleet=fleet or "mixed", road=road,
-                      body=body, entry_rule=entry_rule, entry_margin_s=margin)
-    except ConfigError as exc:
-        raise ConfigError(f"{where}: {exc}") from exc
-    return Scenario(seed=sc.seed, rate_veh_h_lane=sc.rate_veh_h_lane, fleet=sc.fleet,
-                    vehicles=sc.vehicles, entry_rule=sc.entry_rule,
-                    entry_margin_s=sc.entry_margin_s, source="generated",
-                    param_overrides=dict(overrides))
+    return scenario_file.build(road, body)
 
 
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")

@@ -1,14 +1,15 @@
 """``signalfree agent --vid V``: one CAV's agent process on its own (docker-compose, by hand).
 
 The CAV's type, direction, admission time and initial speed come from the scenario (the
-paper's default unless ``--scenario``) by its vid.
+paper's default unless ``--scenario`` or the traffic flags say otherwise) by its vid; the
+scenario and parameters are resolved as for ``run`` (``launch/node_scenario.py``).
 """
 
 from __future__ import annotations
 
 import argparse
 
-from signalfree.launch.node_scenario import add_scenario_arguments, load_scenario
+from signalfree.launch.node_scenario import add_scenario_arguments, load_configuration, print_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,20 +20,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real-time mode: the wall-clock time (Unix s) of sim time 0")
 
 
-def command(args: argparse.Namespace) -> int:
+def agent_config(args: argparse.Namespace, configuration):
+    """The :class:`~signalfree.vehicle_agent.agent.AgentConfig` of ``args.vid``."""
     import time
 
     from signalfree.common.errors import ConfigError
-    from signalfree.common.zenoh_config import check_endpoint
-    from signalfree.vehicle_agent.agent import AgentConfig, AgentSpec, main
+    from signalfree.vehicle_agent.agent import AgentConfig, AgentSpec
 
-    check_endpoint(args.endpoint, allow_hostname=args.docker)
-    scenario, params = load_scenario(args)
     try:
-        v = scenario.vehicle(args.vid)
+        v = configuration.scenario.vehicle(args.vid)
     except (KeyError, ConfigError):
         raise ConfigError(f"no vehicle {args.vid!r} in the scenario") from None
     spec = AgentSpec(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps)
     epoch = args.wall_epoch if args.wall_epoch is not None else time.time()
-    return main(AgentConfig(args.endpoint, args.run_id, spec, params.to_dict(),
-                            args.realtime, epoch, allow_hostname=args.docker))
+    return AgentConfig(args.endpoint, args.run_id, spec, configuration.params.to_dict(),
+                       args.realtime, epoch, allow_hostname=args.docker)
+
+
+def command(args: argparse.Namespace) -> int:
+    from signalfree.common.zenoh_config import check_endpoint
+    from signalfree.vehicle_agent.agent import main
+
+    check_endpoint(args.endpoint, allow_hostname=args.docker)
+    configuration = load_configuration(args)
+    config = agent_config(args, configuration)  # an unknown --vid fails before printing
+    if args.print_config:
+        print_config(configuration)
+        return 0
+    return main(config)

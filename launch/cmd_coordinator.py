@@ -1,14 +1,15 @@
 """``signalfree coordinator``: the coordinator process on its own (docker-compose, by hand).
 
 Deterministic mode orders CAVs by the scenario's admission times (its roster); ``--realtime``
-assigns them in the order they announce themselves.
+assigns them in the order they announce themselves. The scenario is resolved as for ``run``
+(``launch/node_scenario.py``).
 """
 
 from __future__ import annotations
 
 import argparse
 
-from signalfree.launch.node_scenario import add_scenario_arguments, load_scenario
+from signalfree.launch.node_scenario import add_scenario_arguments, load_configuration, print_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -16,12 +17,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", action="store_true", help="no roster: order by arrival")
 
 
+def coordinator_config(args: argparse.Namespace, configuration):
+    """The :class:`~signalfree.coordinator.node.CoordinatorConfig` of the scenario."""
+    from signalfree.coordinator.node import CoordinatorConfig
+
+    roster = None if args.realtime else tuple(configuration.scenario.roster())
+    return CoordinatorConfig(endpoint=args.endpoint, run_id=args.run_id, roster=roster,
+                             allow_hostname=args.docker)
+
+
 def command(args: argparse.Namespace) -> int:
     from signalfree.common.zenoh_config import check_endpoint
-    from signalfree.coordinator.node import CoordinatorConfig, main
+    from signalfree.coordinator.node import main
 
     check_endpoint(args.endpoint, allow_hostname=args.docker)
-    scenario, _ = load_scenario(args)
-    roster = None if args.realtime else tuple(scenario.roster())
-    return main(CoordinatorConfig(endpoint=args.endpoint, run_id=args.run_id, roster=roster,
-                                  allow_hostname=args.docker))
+    configuration = load_configuration(args)
+    if args.print_config:
+        print_config(configuration)
+        return 0
+    return main(coordinator_config(args, configuration))

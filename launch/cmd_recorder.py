@@ -1,17 +1,43 @@
-"""``signalfree recorder``: the recorder process on its own (docker-compose, by hand)."""
+"""``signalfree recorder``: the recorder process on its own (docker-compose, by hand).
+
+Its log's ``scenario`` and ``params`` metadata are those of the scenario and parameters
+resolved as for ``run`` (``launch/node_scenario.py``: the paper's default unless
+``--scenario``, ``--params``, ``--set`` or the traffic flags say otherwise), so a log recorded
+by the compose nodes is summarised, audited and replayed like one of ``signalfree run``.
+"""
 
 from __future__ import annotations
 
 import argparse
 
+from signalfree.launch.node_scenario import add_config_arguments, load_configuration, print_config
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from signalfree.launch.recorder import build_parser
 
-    build_parser(p)
+    build_parser(p, metadata_json=False)
+    add_config_arguments(p)
+
+
+def recorder_config(args: argparse.Namespace, configuration):
+    """The :class:`~signalfree.launch.recorder.RecorderConfig`, metadata from
+    ``configuration``."""
+    from signalfree.launch.analysis.run_metadata import params_record, scenario_record
+    from signalfree.launch.recorder import config_from_args
+
+    return config_from_args(
+        args, scenario=scenario_record(configuration.scenario, configuration.params),
+        params=params_record(configuration.params, mode=args.mode,
+                             extra={"run_id": args.run_id}))
 
 
 def command(args: argparse.Namespace) -> int:
-    from signalfree.launch.recorder import config_from_args, main
+    from signalfree.launch.recorder import main
 
-    return main(config_from_args(args))
+    configuration = load_configuration(args)
+    config = recorder_config(args, configuration)
+    if args.print_config:
+        print_config(configuration)
+        return 0
+    return main(config)

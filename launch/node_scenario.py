@@ -1,40 +1,52 @@
-"""The scenario a single node (coordinator or agent started on its own) works from.
+"""The configuration a single node (coordinator, agent or recorder started on its own) works from.
 
-``signalfree coordinator`` and ``signalfree agent`` are the pieces ``signalfree run`` starts for
-you; started by hand or by docker-compose they need the same scenario and parameters as each
-other: the paper's default, or the same ``--scenario``/``--params`` files given to every node.
+``signalfree coordinator``, ``agent`` and ``recorder`` are the pieces ``signalfree run`` starts
+for you; started by hand or by docker-compose they need the same scenario and parameters as
+each other, so each takes the same ``--params``, ``--scenario``, ``--set`` and traffic flags as
+``run`` and resolves them through the one loader, ``launch/configuration.py`` (default: the
+paper's scenario with the default parameters). ``--print-config`` prints what a node resolved,
+with the origin of every value, and exits.
 """
 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
+import json
+
+
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    """The configuration flags of ``run`` (``configuration.add_arguments``) and
+    ``--print-config``."""
+    from signalfree.launch.configuration import add_arguments
+
+    add_arguments(p)
+    p.add_argument("--print-config", action="store_true",
+                   help="print the scenario and parameters this node would use (and where "
+                        "each value came from), and exit")
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
+    """Endpoint, run id, ``--docker`` and :func:`add_config_arguments`."""
     p.add_argument("--endpoint", required=True, help="router endpoint, tcp/127.0.0.1:<port>")
     p.add_argument("--run-id", required=True)
-    p.add_argument("--scenario", type=Path, help="scenario TOML (default: the paper's)")
-    p.add_argument("--params", type=Path, help="parameter overrides (TOML)")
     p.add_argument("--docker", action="store_true",
                    help="docker-compose only: allow a service hostname in --endpoint")
+    add_config_arguments(p)
+
+
+def load_configuration(args: argparse.Namespace):
+    """The node's :class:`~signalfree.launch.configuration.Configuration` (the same one ``run``
+    would build from the same flags)."""
+    from signalfree.launch.configuration import from_args
+
+    return from_args(args)
 
 
 def load_scenario(args: argparse.Namespace):
-    """(scenario, params) from --scenario/--params, or the paper's default scenario."""
-    import tomllib
+    """(scenario, params) of :func:`load_configuration`."""
+    config = load_configuration(args)
+    return config.scenario, config.params
 
-    from signalfree.common.errors import ConfigError
-    from signalfree.common.params import Params
-    from signalfree.common.scenario import load_toml, paper_default
 
-    overrides = {}
-    if args.params is not None:
-        try:
-            overrides = tomllib.loads(Path(args.params).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise ConfigError(f"{args.params}: {exc}") from None
-    params = Params.from_dict(overrides)
-    if args.scenario is not None:
-        return load_toml(args.scenario, params.road, params.body), params
-    return paper_default(params.road, params.body), params
+def print_config(config) -> None:
+    print(json.dumps(config.to_dict(), indent=2))

@@ -297,17 +297,22 @@ def main(config: RecorderConfig) -> int:
     return 0
 
 
-def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    """The recorder's arguments (``signalfree record`` may reuse them)."""
+def build_parser(parser: argparse.ArgumentParser | None = None, *,
+                 metadata_json: bool = True) -> argparse.ArgumentParser:
+    """The recorder's arguments. ``metadata_json``: take the ``scenario`` and ``params``
+    metadata as raw JSON (``--scenario-json``, ``--params-json``: ``python -m
+    signalfree.launch.recorder``, for tests and debugging); ``signalfree recorder`` instead
+    builds them from its scenario and parameters (``launch/cmd_recorder.py``)."""
     p = parser or argparse.ArgumentParser(prog="signalfree-recorder", description=__doc__)
     p.add_argument("--endpoint", required=True, help="router endpoint, tcp/127.0.0.1:<port>")
     p.add_argument("--run-id", required=True)
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--mode", choices=MODES, default="sim")
-    p.add_argument("--scenario-json", default="{}",
-                   help="scenario metadata: a JSON object of string values")
-    p.add_argument("--params-json", default="{}",
-                   help="params metadata: a JSON object of string values")
+    if metadata_json:
+        p.add_argument("--scenario-json", default="{}",
+                       help="scenario metadata: a JSON object of string values")
+        p.add_argument("--params-json", default="{}",
+                       help="params metadata: a JSON object of string values")
     p.add_argument("--expected-exits", type=int, default=None)
     p.add_argument("--timeout", type=float, default=None, dest="timeout_s")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
@@ -316,7 +321,10 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return p
 
 
-def config_from_args(args: argparse.Namespace) -> RecorderConfig:
+def config_from_args(args: argparse.Namespace, *, scenario: Mapping[str, str] | None = None,
+                     params: Mapping[str, str] | None = None) -> RecorderConfig:
+    """The config of :func:`build_parser`'s arguments; ``scenario`` / ``params`` (metadata
+    records) stand for ``--scenario-json`` / ``--params-json``."""
     def obj(text: str, name: str) -> dict[str, str]:
         try:
             data = json.loads(text)
@@ -324,9 +332,12 @@ def config_from_args(args: argparse.Namespace) -> RecorderConfig:
             raise ConfigError(f"--{name}-json is not JSON: {exc}") from exc
         return _str_map(name, data)
 
+    if scenario is None:
+        scenario = obj(args.scenario_json, "scenario")
+    if params is None:
+        params = obj(args.params_json, "params")
     return RecorderConfig(endpoint=args.endpoint, run_id=args.run_id, out=args.out,
-                          mode=args.mode, scenario=obj(args.scenario_json, "scenario"),
-                          params=obj(args.params_json, "params"),
+                          mode=args.mode, scenario=scenario, params=params,
                           expected_exits=args.expected_exits, timeout_s=args.timeout_s,
                           overwrite=args.overwrite, allow_hostname=args.docker)
 

@@ -42,12 +42,9 @@ BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--vehicles", type=int, default=20, help="number of CAVs (default 20)")
-    p.add_argument("--rate", type=float, default=700.0, help="arrivals per lane [veh/h]")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--fleet", choices=("mixed", "cv", "shev", "bev"), default="mixed")
-    p.add_argument("--scenario", type=Path, help="scenario TOML (overrides the four above)")
-    p.add_argument("--params", type=Path, help="parameter overrides (TOML)")
+    from signalfree.launch.configuration import add_arguments as add_configuration
+
+    add_configuration(p)  # --params --scenario --set --vehicles --rate --seed --fleet
     p.add_argument("--out", type=Path, help="log file (default signalfree-<run id>.mcap)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     p.add_argument("--realtime", type=float, metavar="X",
@@ -55,7 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--price", default="2022-10", help="price period for the costs")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--print-config", action="store_true",
-                   help="print the scenario, parameters and Zenoh configs, and exit")
+                   help="print the scenario, parameters (and where each value came from) "
+                        "and Zenoh configs, and exit")
     p.add_argument("--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
                    help="serve the run live to Foxglove on ws://127.0.0.1:PORT")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after [s wall]")
@@ -78,41 +76,15 @@ class RunConfig:
     kill_recorder_after_s: float | None = None  # tests: kill -9 the recorder this long [s,
     # wall] after the first plan
     measure_relay: bool = False  # benchmarks: receipt time of every plan and of its relays
+    sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:
-    import tomllib
-
     from signalfree.common.errors import ConfigError
     from signalfree.common.keys import new_run_id
-    from signalfree.common.params import Params
-    from signalfree.common.scenario import generate, load_toml
+    from signalfree.launch.configuration import from_args
 
-    overrides = {}
-    if args.params is not None:
-        try:
-            overrides = tomllib.loads(Path(args.params).read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"no such parameter file: {args.params}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{args.params}: not TOML: {exc}") from None
-    params = Params.from_dict(overrides)
-    if args.scenario is not None:
-        scenario = load_toml(args.scenario, params.road, params.body)
-        if scenario.param_overrides:
-            merged = params.to_dict()
-            for group, values in scenario.param_overrides.items():
-                merged.setdefault(group, {})
-                if isinstance(values, dict):
-                    merged[group] = {**merged[group], **values}
-            params = Params.from_dict(merged)
-    else:
-        if args.vehicles < 1:
-            raise ConfigError("--vehicles must be at least 1")
-        if not args.rate > 0:
-            raise ConfigError("--rate must be positive")
-        scenario = generate(args.vehicles, args.rate, args.seed, args.fleet, params.road,
-                            params.body)
+    configuration = from_args(args)
     if args.realtime is not None and not args.realtime > 0:
         raise ConfigError("--realtime X needs X > 0")
     run_id = new_run_id()
@@ -122,8 +94,9 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     from signalfree.launch.analysis.prices import price
 
     price(args.price)  # an unknown period is a ConfigError now, not after the run
-    return RunConfig(scenario, params, out, run_id, args.realtime, args.price, args.timeout,
-                     not args.no_progress and not args.json, args.foxglove, args.overwrite)
+    return RunConfig(configuration.scenario, configuration.params, out, run_id, args.realtime,
+                     args.price, args.timeout, not args.no_progress and not args.json,
+                     args.foxglove, args.overwrite, sources=dict(configuration.sources))
 
 
 def print_config(config: RunConfig) -> None:
@@ -135,6 +108,7 @@ def print_config(config: RunConfig) -> None:
         "realtime": config.realtime,
         "scenario": config.scenario.to_dict(),
         "params": config.params.to_dict(),
+        "sources": config.sources,
         "zenoh": {"router": json.loads(config_text(router_config_dict(7447))),
                   "client": json.loads(config_text(client_config_dict("tcp/127.0.0.1:7447")))},
     }, indent=2))

@@ -9,13 +9,17 @@ Use::
     signalfree solo --type shev --v0 5                 # human-readable summary
     signalfree solo --type bev --v0 12 --json          # exactly one JSON object on stdout
     signalfree solo --type cv --v0 8 --price 2021-10 --params mine.toml --plain
+    signalfree solo --type shev --v0 5 --scenario examples/scenario.toml --set road.t_delta_s=2
     signalfree solo --print-config [--params mine.toml]   # the full parameters, as JSON
 
-``--params FILE.toml`` holds overrides in the layout of ``Params.to_dict()`` (tables ``road``,
-``body``, ``shev``, ``cv``, ``bev``, ``weights``, ``solver``); an unknown key is an error that
-names it (exit 2). ``--plain`` solves through ``problem.solve`` instead of the Clarabel fast
-path. The exit code is 0 once the trip is done, whatever its solve statuses (a fallback is a
-status, reported in ``status_counts``, not a failure).
+The parameters are resolved as for every command (``launch/configuration.py``): the defaults,
+then ``--params FILE.toml`` (overrides in the layout of ``Params.to_dict()``: tables ``road``,
+``body``, ``shev``, ``cv``, ``bev``, ``weights``, ``solver``), then the ``[params]`` of
+``--scenario FILE.toml``, then each ``--set GROUP.KEY=VALUE``; an unknown key is an error that
+names it and its file (exit 2). ``--print-config`` prints them with the origin of every value
+(and the scenario, when ``--scenario`` is given). ``--plain`` solves through ``problem.solve``
+instead of the Clarabel fast path. The exit code is 0 once the trip is done, whatever its solve
+statuses (a fallback is a status, reported in ``status_counts``, not a failure).
 """
 
 from __future__ import annotations
@@ -23,13 +27,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from signalfree.common.errors import ConfigError
 from signalfree.common.params import VEHICLE_TYPES, Params
 from signalfree.launch.analysis.prices import OCT_2022
+from signalfree.launch.configuration import add_arguments as add_configuration
+from signalfree.launch.configuration import from_args
+from signalfree.launch.configuration import load as load_configuration
 
 # Keys every --json object has (tests and scripts rely on them).
 JSON_KEYS = ("vtype", "v0", "travel_time_s", "fuel_g", "elec_J", "soc_start", "soc_end",
@@ -49,32 +55,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"price period of the trip cost (default {OCT_2022})")
     parser.add_argument("--prices", type=Path, default=None, metavar="CSV",
                         help="price series to use instead of the packaged one")
-    parser.add_argument("--params", type=Path, default=None, metavar="FILE.toml",
-                        help="parameter overrides (tables road, body, shev, cv, bev, weights, "
-                             "solver); unknown keys are an error")
+    add_configuration(parser, traffic=False,
+                      scenario_help="take the [params] of this scenario file (over --params)")
     parser.add_argument("--plain", action="store_true",
                         help="plain cvxpy solve path instead of the Clarabel fast path")
     parser.add_argument("--print-config", action="store_true",
-                        help="print the full parameters (after --params) as JSON and exit")
+                        help="print the full parameters (and where each value came from) as "
+                             "JSON and exit")
 
 
 def load_params(path: Path | None) -> Params:
-    """The defaults, with the overrides of the TOML file ``path`` if given."""
-    if path is None:
-        return Params()
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the parameter file ({exc.strerror or exc})") \
-            from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
-    try:
-        return Params.from_dict(data)
-    except ConfigError as exc:
-        exc.args = (f"{path}: {exc}",)  # keep the type (UnknownKeyError), name the file
-        raise
+    """The defaults, with the overrides of the TOML file ``path`` if given
+    (``configuration.load(params_file=path)``; kept for callers of the old name)."""
+    return load_configuration(params_file=path, traffic=False).params
 
 
 def check_v0(v0: float, params: Params) -> float:
@@ -91,9 +84,10 @@ def _finite_or_none(value: Any) -> Any:
 
 
 def command(args: argparse.Namespace) -> int:
-    params = load_params(args.params)
+    configuration = from_args(args, traffic=False)
+    params = configuration.params
     if args.print_config:
-        print(json.dumps(params.to_dict(), indent=2))
+        print(json.dumps(configuration.to_dict(), indent=2))
         return 0
     missing = [flag for flag, value in (("--type", args.vtype), ("--v0", args.v0))
                if value is None]

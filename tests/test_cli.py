@@ -260,7 +260,7 @@ def test_solo_params_unknown_key_exits_2_naming_it(capsys, tmp_path):
 
 
 @pytest.mark.parametrize("text, expect", [
-    ("[road\n", "invalid TOML"),
+    ("[road\n", "not valid TOML"),
     ("[road]\nds_m = 'two'\n", "road.ds_m must be float"),
 ])
 def test_solo_params_bad_file_exits_2(capsys, tmp_path, text, expect):
@@ -274,20 +274,23 @@ def test_solo_params_bad_file_exits_2(capsys, tmp_path, text, expect):
 def test_solo_params_missing_file_exits_2(capsys, tmp_path):
     code, _, err = run(capsys, "solo", "--print-config", "--params", str(tmp_path / "no.toml"))
     assert code == 2
-    assert "cannot read" in err
+    assert "params file not found" in err and "no.toml" in err
 
 
 def test_solo_print_config(capsys, tmp_path):
     code, out, _ = run(capsys, "solo", "--print-config")
     assert code == 0
-    assert json.loads(out) == Params().to_dict()
+    data = json.loads(out)
+    assert data["params"] == Params().to_dict() and data["scenario"] is None
+    assert set(data["sources"].values()) == {"default"}
 
     mine = tmp_path / "mine.toml"
     mine.write_text("[road]\nt_delta_s = 1.5\n[solver]\nmax_iter = 50\n")
     code, out, _ = run(capsys, "solo", "--print-config", "--params", str(mine))
     assert code == 0
     data = json.loads(out)
-    assert data["road"]["t_delta_s"] == 1.5 and data["solver"]["max_iter"] == 50
+    assert data["params"]["road"]["t_delta_s"] == 1.5 and data["params"]["solver"]["max_iter"] == 50
+    assert data["sources"]["params.road.t_delta_s"] == f"params file {mine}"
 
 
 def test_solo_params_apply_to_the_v0_range(capsys, tmp_path):

@@ -80,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_setup(args: argparse.Namespace) -> Setup:
-    from signalfree.launch.solo import load_params
+    from signalfree.launch.configuration import from_args
 
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
@@ -107,7 +107,8 @@ def build_setup(args: argparse.Namespace) -> Setup:
         grids = {f: grid for f in FLEETS}
     else:
         grids = dict(QUICK_GRIDS if args.quick else GRIDS)
-    return Setup(base=load_params(args.params), seeds=seeds, n=n, rate=args.rate, grids=grids,
+    base = from_args(args, traffic=False).params  # launch/configuration.py: the one loader
+    return Setup(base=base, seeds=seeds, n=n, rate=args.rate, grids=grids,
                  prices=prices, panels=panels,
                  prices_path=str(args.prices) if args.prices else "the packaged series",
                  quick=args.quick)

@@ -1,0 +1,240 @@
+"""The one run configuration: (``--params`` file, ``--scenario`` file, CLI flags) -> the final
+:class:`~signalfree.common.params.Params` and :class:`~signalfree.common.scenario.Scenario`,
+and where each value came from.
+
+Every command that takes parameters or traffic goes through here: ``run``, the node commands
+(``coordinator``, ``agent``, ``recorder``, by ``launch/node_scenario.py``), ``solo`` and
+``study``. The precedence is the same everywhere; a later level wins:
+
+1. the defaults (``common/params.py``; for the traffic, the paper's scenario:
+   ``common.scenario.TRAFFIC_DEFAULTS``);
+2. the ``--params FILE.toml`` file (tables ``road``, ``body``, ``shev``, ``cv``, ``bev``,
+   ``weights``, ``solver``);
+3. the ``--scenario FILE.toml`` file: its ``[params]`` tables and its traffic keys;
+4. the command line: ``--set GROUP.KEY=VALUE`` for a parameter (repeatable), and ``--vehicles``,
+   ``--rate``, ``--seed``, ``--fleet`` for the traffic.
+
+A traffic flag given together with ``--scenario`` is an error naming both (the file says what
+the traffic is; two answers would be a guess). The traffic is sampled, or the file's vehicle
+list admitted by the entry rule, only once every parameter is final, so the parameters that
+shape it (the speed range, t_δ, the mass) are the ones the vehicles then run with. Each level
+is checked as it is applied, so an error names the file or the flag that made it; errors are
+:class:`~signalfree.common.errors.ConfigError` (unknown keys: ``UnknownKeyError``), exit 2.
+
+Use::
+
+    add_arguments(parser)                      # --params --scenario --set [--vehicles ...]
+    config = from_args(args)                   # a Configuration
+    config.params, config.scenario             # the final Params and Scenario
+    config.sources["params.road.t_delta_s"]    # "default", "params file p.toml",
+                                               # "scenario file s.toml" or "cli --set"
+    print(json.dumps(config.to_dict()))        # what --print-config shows
+    load(params_file="p.toml", scenario_file="s.toml", settings=["road.t_delta_s=2"])
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from signalfree.common.errors import ConfigError, UnknownKeyError
+from signalfree.common.params import Params
+from signalfree.common.scenario import FLEETS, TRAFFIC_DEFAULTS, Scenario, generate, read_toml
+
+DEFAULT = "default"
+CLI_SET = "cli --set"
+# traffic flag (its dest) -> (its option string, the scenario file's key it stands for)
+TRAFFIC_FLAGS: Mapping[str, tuple[str, str]] = {
+    "vehicles": ("--vehicles", "n_vehicles"), "rate": ("--rate", "rate_veh_h_lane"),
+    "seed": ("--seed", "seed"), "fleet": ("--fleet", "fleet")}
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """The final parameters and traffic of a command, and the origin of every value.
+
+    ``scenario`` is None only where no traffic was asked for (``solo`` and ``study`` without
+    ``--scenario``). ``sources`` maps a dotted key of :meth:`to_dict` (``params.road.t_delta_s``,
+    ``scenario.seed``) to where its value came from: ``"default"``, ``"params file X"``,
+    ``"scenario file Y"``, ``"cli --set"`` or ``"cli --seed"`` (etc.).
+    """
+
+    params: Params
+    scenario: Scenario | None
+    sources: Mapping[str, str]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"params": self.params.to_dict(),
+                "scenario": None if self.scenario is None else self.scenario.to_dict(),
+                "sources": dict(self.sources)}
+
+
+def add_arguments(parser: argparse.ArgumentParser, *, traffic: bool = True,
+                  scenario_help: str | None = None) -> None:
+    """``--params``, ``--scenario``, ``--set`` and, with ``traffic``, the four traffic flags.
+
+    The traffic flags default to None, so that :func:`from_args` can tell a flag given on the
+    command line from its default (and refuse one given with ``--scenario``).
+    """
+    parser.add_argument("--params", type=Path, metavar="FILE.toml",
+                        help="parameter overrides (tables road, body, shev, cv, bev, weights, "
+                             "solver); unknown keys are an error")
+    parser.add_argument("--scenario", type=Path, metavar="FILE.toml",
+                        help=scenario_help or "scenario file: the traffic and its [params] "
+                             "(not with --vehicles, --rate, --seed, --fleet)")
+    parser.add_argument("--set", action="append", metavar="GROUP.KEY=VALUE", default=None,
+                        help="one parameter, over --params and the scenario's [params] "
+                             "(repeatable), e.g. --set road.t_delta_s=1.5")
+    if traffic:
+        d = TRAFFIC_DEFAULTS
+        parser.add_argument("--vehicles", type=int, metavar="N",
+                            help=f"number of CAVs (default {d['n_vehicles']})")
+        parser.add_argument("--rate", type=float, metavar="VEH_H",
+                            help=f"arrivals per lane [veh/h] (default {d['rate_veh_h_lane']:g})")
+        parser.add_argument("--seed", type=int, help=f"sampling seed (default {d['seed']})")
+        parser.add_argument("--fleet", choices=FLEETS,
+                            help=f"vehicle types (default {d['fleet']})")
+
+
+def from_args(args: argparse.Namespace, *, traffic: bool = True) -> Configuration:
+    """:func:`load` from the arguments of :func:`add_arguments` (those absent count as not
+    given). ``traffic=False``: the command has no traffic flags and needs a scenario only if
+    ``--scenario`` is given."""
+    flags = {name: getattr(args, name, None) for name in TRAFFIC_FLAGS} if traffic else {}
+    return load(params_file=getattr(args, "params", None),
+                scenario_file=getattr(args, "scenario", None),
+                settings=getattr(args, "set", None) or (), traffic=traffic, **flags)
+
+
+def load(*, params_file: str | Path | None = None, scenario_file: str | Path | None = None,
+         settings: Sequence[str] = (), vehicles: int | None = None, rate: float | None = None,
+         seed: int | None = None, fleet: str | None = None,
+         traffic: bool = True) -> Configuration:
+    """The final configuration; see the module docstring for the precedence.
+
+    ``settings``: ``GROUP.KEY=VALUE`` strings (``--set``); VALUE is read as a TOML value, or
+    taken as a bare string when it is not one (``solver.braking_bound=paper``). The traffic
+    arguments are the flags' values, None when not given. ``traffic=False``: no scenario
+    unless ``scenario_file``.
+    """
+    given = {name: value for name, value in
+             (("vehicles", vehicles), ("rate", rate), ("seed", seed), ("fleet", fleet))
+             if value is not None}
+    if scenario_file is not None and given:
+        flags = ", ".join(TRAFFIC_FLAGS[name][0] for name in given)
+        raise ConfigError(f"--scenario {scenario_file} and {flags}: the scenario file sets the "
+                          "traffic; give one or the other")
+
+    merged = Params().to_dict()
+    sources = {f"params.{group}.{key}": DEFAULT
+               for group, values in merged.items() for key in values}
+    if params_file is not None:
+        origin = f"params file {params_file}"
+        _apply(merged, sources, _read_params_file(Path(params_file)), origin, origin)
+    file = None
+    if scenario_file is not None:
+        file = read_toml(scenario_file)
+        _apply(merged, sources, file.params, file.where, file.where)
+    for text in settings:
+        _apply(merged, sources, _parse_setting(text), CLI_SET, f"--set {text}")
+    params = Params.from_dict(merged)  # checked level by level in _apply
+
+    traffic_sources: dict[str, str] = {}
+    scenario = None
+    if file is not None:
+        for key in TRAFFIC_DEFAULTS:
+            traffic_sources[f"scenario.{key}"] = file.where if key in file.traffic else DEFAULT
+        if file.vehicles is not None:
+            traffic_sources["scenario.n_vehicles"] = file.where
+            traffic_sources["scenario.vehicles"] = file.where
+        scenario = file.build(params.road, params.body)
+    elif traffic:
+        values = dict(TRAFFIC_DEFAULTS)
+        for key in TRAFFIC_DEFAULTS:
+            traffic_sources[f"scenario.{key}"] = DEFAULT
+        for name, value in given.items():
+            flag, key = TRAFFIC_FLAGS[name]
+            values[key] = _check_flag(flag, value)
+            traffic_sources[f"scenario.{key}"] = f"cli {flag}"
+        scenario = generate(values["n_vehicles"], values["rate_veh_h_lane"], seed=values["seed"],
+                            fleet=values["fleet"], road=params.road, body=params.body,
+                            entry_rule=values["entry_rule"],
+                            entry_margin_s=values["entry_margin_s"])
+    return Configuration(params=params, scenario=scenario, sources={**sources, **traffic_sources})
+
+
+# -- the levels ------------------------------------------------------------------------------
+
+def _read_params_file(path: Path) -> Mapping[str, Any]:
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"params file not found: {path}") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read params file {path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"params file {path}: not valid TOML: {exc}") from None
+
+
+def _apply(merged: dict[str, dict[str, Any]], sources: dict[str, str], layer: Any,
+           source: str, where: str) -> None:
+    """Lay ``layer`` (Params.to_dict() layout, any subset) over ``merged`` and check the result.
+
+    Its keys are checked first (an unknown key names ``where``); then the merged values, so
+    that a value made wrong by this level is reported against it.
+    """
+    if not isinstance(layer, Mapping):
+        raise ConfigError(f"{where}: the parameters must be a table, got {type(layer).__name__}")
+    unknown = [str(g) for g in layer if g not in merged]
+    if unknown:
+        raise UnknownKeyError(f"params of {where}", unknown, list(merged))
+    for group, values in layer.items():
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"{where}: params.{group} must be a table, got "
+                              f"{type(values).__name__} {values!r}")
+        unknown = [str(k) for k in values if k not in merged[group]]
+        if unknown:
+            raise UnknownKeyError(f"params.{group} of {where}", unknown, list(merged[group]))
+    for group, values in layer.items():
+        for key, value in values.items():
+            merged[group][key] = copy.deepcopy(value)
+            sources[f"params.{group}.{key}"] = source
+    try:
+        Params.from_dict(merged)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _parse_setting(text: str) -> dict[str, dict[str, Any]]:
+    """``GROUP.KEY=VALUE`` -> {GROUP: {KEY: VALUE}}."""
+    key, sep, raw = str(text).partition("=")
+    parts = key.strip().split(".")
+    if not sep or len(parts) != 2 or not all(parts) or not raw.strip():
+        raise ConfigError(f"--set {text!r}: expected GROUP.KEY=VALUE, e.g. road.t_delta_s=1.5")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # a bare word: a string setting such as solver.braking_bound=paper
+    return {parts[0]: {parts[1]: value}}
+
+
+def _check_flag(flag: str, value: Any) -> Any:
+    if flag != "--fleet" and isinstance(value, bool):
+        raise ConfigError(f"{flag} must be a number, got {value!r}")
+    if flag == "--vehicles" and not (isinstance(value, int) and value >= 1):
+        raise ConfigError(f"--vehicles must be at least 1, got {value!r}")
+    if flag == "--rate" and not (isinstance(value, (int, float)) and math.isfinite(value)
+                                 and value > 0):
+        raise ConfigError(f"--rate must be a positive number, got {value!r}")
+    if flag == "--seed" and not (isinstance(value, int) and value >= 0):
+        raise ConfigError(f"--seed must be an integer >= 0, got {value!r}")
+    if flag == "--fleet" and value not in FLEETS:
+        raise ConfigError(f"--fleet must be one of {', '.join(FLEETS)}, got {value!r}")
+    return float(value) if flag == "--rate" else value
+
