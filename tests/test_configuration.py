@@ -326,3 +326,84 @@ def test_a_value_is_reported_against_the_level_that_broke_it(tmp_path):
 ])
 def test_bad_traffic_flags(capsys, argv, needle):
     assert needle in cli_error(capsys, "run", *argv, "--print-config")
+
+
+# -- the node commands as processes, as docker-compose starts them ------------------------------
+
+@pytest.mark.slow
+def test_node_processes_run_the_scenario_with_its_params(tmp_path):
+    """recorder, coordinator and two agents, each `signalfree ... --scenario S` in its own
+    process: the second CAV enters t_δ = 2 s (the file's, not the default 1 s) plus the margin
+    behind the first, and the log records the loader's scenario and parameters."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    from signalfree.common.keys import RunKeys
+    from signalfree.common.messages import PlanMessage, decode_message
+    from signalfree.common.zenoh_bus import ZenohBus, open_router
+    from signalfree.common.zenoh_config import client_config
+    from signalfree.launch.analysis.prices import price
+    from signalfree.launch.recording import LogReader
+    from signalfree.launch.run import summarise_log
+
+    path = tmp_path / "two.toml"
+    path.write_text('[[vehicle]]\nvid = "a"\narrival_s = 0.0\nv0_mps = 8.0\ndirection = "N"\n'
+                    'vtype = "cv"\n'
+                    '[[vehicle]]\nvid = "b"\narrival_s = 0.5\nv0_mps = 8.0\ndirection = "N"\n'
+                    'vtype = "cv"\n'
+                    "[params.road]\nt_delta_s = 2.0\n")
+    expected = configuration.load(scenario_file=path)
+    b = expected.scenario.vehicle("b")
+    assert b.admit_s >= 2.5 and b.admit_s == pytest.approx(2.0 + 0.5)
+    keys = RunKeys("cfgnodes")
+    out = tmp_path / "nodes.mcap"
+    procs: list[subprocess.Popen] = []
+
+    def start(*argv: str) -> subprocess.Popen:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "signalfree.launch.cli", argv[0], "--endpoint", endpoint,
+             "--run-id", keys.run_id, "--scenario", str(path), *argv[1:]],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        procs.append(proc)
+        return proc
+
+    with open_router() as router, ZenohBus.open(client_config(router.endpoint)) as bus:
+        endpoint = router.endpoint
+        ready = threading.Event()
+        bus.watch_liveliness(keys.recorder_alive(), lambda k: ready.set(), lambda k: None)
+        try:
+            recorder = start("recorder", "--out", str(out), "--expected-exits", "2",
+                             "--timeout", "300")
+            assert ready.wait(120), "the recorder never became ready"
+            start("agent", "--vid", "a")
+            start("agent", "--vid", "b")
+            start("coordinator")
+            _, err = recorder.communicate(timeout=300)
+            assert recorder.returncode == 0, err
+            for proc in procs[1:3]:  # the agents exit after L+S
+                proc.communicate(timeout=60)
+                assert proc.returncode == 0
+        finally:
+            for proc in procs:
+                if proc.poll() is None:
+                    os.killpg(proc.pid, signal.SIGTERM)
+                    try:
+                        proc.communicate(timeout=20)
+                    except subprocess.TimeoutExpired:
+                        os.killpg(proc.pid, signal.SIGKILL)
+                        proc.communicate()
+
+    with LogReader(out) as log:
+        assert load_run(log.metadata()) == (expected.scenario, expected.params)
+        first = {}
+        for rec in log.messages(keys.plan("b")):
+            msg = decode_message(rec.payload)
+            if isinstance(msg, PlanMessage) and msg.k == 0:
+                first = msg
+                break
+    assert first and first.t >= b.admit_s - 1e-9  # entered no earlier than the file's rule
+    summary = summarise_log(out, price("2022-10"))
+    assert summary["safety"]["ok"] and summary["vehicles"] == 2
