@@ -125,6 +125,10 @@ def load(*, params_file: str | Path | None = None, scenario_file: str | Path | N
     given = {name: value for name, value in
              (("vehicles", vehicles), ("rate", rate), ("seed", seed), ("fleet", fleet))
              if value is not None}
+    if given and not traffic:
+        raise TypeError("traffic flags given to load(traffic=False)")
+    if isinstance(settings, str):
+        settings = [settings]
     if scenario_file is not None and given:
         flags = ", ".join(TRAFFIC_FLAGS[name][0] for name in given)
         raise ConfigError(f"--scenario {scenario_file} and {flags}: the scenario file sets the "
