@@ -42,11 +42,5 @@ def load_configuration(args: argparse.Namespace):
     return from_args(args)
 
 
-def load_scenario(args: argparse.Namespace):
-    """(scenario, params) of :func:`load_configuration`."""
-    config = load_configuration(args)
-    return config.scenario, config.params
-
-
 def print_config(config) -> None:
     print(json.dumps(config.to_dict(), indent=2))

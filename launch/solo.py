@@ -35,7 +35,6 @@ from signalfree.common.params import VEHICLE_TYPES, Params
 from signalfree.launch.analysis.prices import OCT_2022
 from signalfree.launch.configuration import add_arguments as add_configuration
 from signalfree.launch.configuration import from_args
-from signalfree.launch.configuration import load as load_configuration
 
 # Keys every --json object has (tests and scripts rely on them).
 JSON_KEYS = ("vtype", "v0", "travel_time_s", "fuel_g", "elec_J", "soc_start", "soc_end",
@@ -62,12 +61,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--print-config", action="store_true",
                         help="print the full parameters (and where each value came from) as "
                              "JSON and exit")
-
-
-def load_params(path: Path | None) -> Params:
-    """The defaults, with the overrides of the TOML file ``path`` if given
-    (``configuration.load(params_file=path)``; kept for callers of the old name)."""
-    return load_configuration(params_file=path, traffic=False).params
 
 
 def check_v0(v0: float, params: Params) -> float:
