@@ -31,7 +31,7 @@ def agent_config(args: argparse.Namespace, configuration):
         v = configuration.scenario.vehicle(args.vid)
     except (KeyError, ConfigError):
         raise ConfigError(f"no vehicle {args.vid!r} in the scenario") from None
-    spec = AgentSpec.of(scenario, v.vid)
+    spec = AgentSpec.of(configuration.scenario, v.vid)
     epoch = args.wall_epoch if args.wall_epoch is not None else time.time()
     return AgentConfig(args.endpoint, args.run_id, spec, configuration.params.to_dict(),
                        args.realtime, epoch, allow_hostname=args.docker)

@@ -151,8 +151,8 @@ def test_solo_scenario_takes_its_params(capsys, scenario_file):
 
 
 def test_study_resolves_params_as_run_does(capsys, tmp_path, monkeypatch):
-    """study has --params only (its traffic is the sweep's): the file gives the parameters that
-    run gets from it, and each study run samples its traffic with them."""
+    """study's --params (its traffic is the sweep's): the file gives the parameters that run
+    gets from it, and each study run samples its traffic with them."""
     from signalfree.launch import inprocess
     from signalfree.launch.study.cli import build_setup
     from signalfree.launch.study.runs import compute_run
@@ -182,6 +182,17 @@ def test_study_resolves_params_as_run_does(capsys, tmp_path, monkeypatch):
         compute_run(make_task("cv", 4, 8, 900.0, setup.base, w1))
     assert seen["params"] == setup.base
     assert [v.to_dict() for v in seen["scenario"].vehicles] == run["scenario"]["vehicles"]
+
+
+def test_study_scenario_gives_its_params_to_every_run(capsys, scenario_file):
+    """study --scenario: the file's [params] are the base of every run, as run gets them."""
+    from signalfree.launch.study.cli import build_setup
+
+    args, _ = parse("study", "tradeoff", "--scenario", str(scenario_file), "--seeds", "4")
+    setup = build_setup(args)
+    run = cli_json(capsys, "run", "--scenario", str(scenario_file), "--print-config")
+    assert setup.base == Params.from_dict(run["params"])
+    assert setup.base.road.t_delta_s == 2.0
 
 
 # -- precedence ------------------------------------------------------------------------------

@@ -74,8 +74,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"arrival rate per lane [veh/h] (default {RATE_VEH_H_LANE:g})")
     parser.add_argument("--w1", default=None, metavar="W,W,...",
                         help="one W1 grid for every fleet instead of the documented grids")
-    parser.add_argument("--params", type=Path, default=None, metavar="FILE.toml",
-                        help="parameter overrides for every run (W1 is set by the sweep)")
+    from signalfree.launch.configuration import add_arguments as add_configuration
+
+    add_configuration(parser, traffic=False, scenario_help=(
+        "a scenario file whose [params] every run takes (its traffic is not used: the study "
+        "samples its own, by fleet, seed, --n-cavs and --rate)"))
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
