@@ -40,6 +40,7 @@ from typing import Any
 
 from signalfree.launch.analysis.assessment import Assessment, assess
 from signalfree.common.errors import ConfigError, LogError
+from signalfree.common.keys import parse_key
 from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
 from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
@@ -115,7 +116,7 @@ def read_run(path: str | os.PathLike[str]) -> RunData:
         if not run.plans:
             raise LogError(f"{run.path} holds no plan messages "
                            "(no sf/<run>/cav/<vid>/plan topic)")
-        run_ids = {topic.split("/")[1] for topic in run.plan_topics.values()}
+        run_ids = {parse_key(topic).run_id for topic in run.plan_topics.values()}
         return RunData(path=run.path, run_id=min(run_ids) if len(run_ids) == 1 else None,
                        plans={v: list(p) for v, p in sorted(run.plans.items())},
                        trips=dict(run.trips), scenario=run.scenario,
