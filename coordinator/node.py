@@ -28,7 +28,7 @@ import threading
 from collections import deque
 from dataclasses import dataclass, fields
 from types import MappingProxyType
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Protocol, Sequence
 
 from signalfree.common.bus import Bus, Handle
 from signalfree.common.errors import (
@@ -62,6 +62,23 @@ DROP_INTERNAL = DropReason.INTERNAL
 _LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
+class PendingCall(Protocol):
+    """What a timer factory returns: a call that will happen unless cancelled."""
+
+    def cancel(self) -> None: ...
+
+
+TimerFactory = Callable[[float, Callable[[], None]], PendingCall]
+
+
+def thread_timer(delay_s: float, fn: Callable[[], None]) -> PendingCall:
+    """The default timer factory: ``fn()`` on a daemon thread after ``delay_s`` [s, wall]."""
+    timer = threading.Timer(delay_s, fn)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
 @dataclass(frozen=True)
 class CoordinatorCounters:
     """A snapshot of what the coordinator has seen and done."""
@@ -92,6 +109,9 @@ class Coordinator:
     ``roster``: the expected (vid, admission time) of every CAV, for deterministic ordering;
     None for real-time mode. ``vanish_grace_s``: how long after a liveliness token goes the
     CAV is declared vanished, in case its exit plan is still on its way (0: at once).
+    ``timer``: how the grace is waited for, ``timer(delay_s, fn) -> handle with cancel()``
+    (default :func:`thread_timer`; tests pass a fake and fire it themselves). It is called
+    under the coordinator's lock, so it must not call ``fn`` before returning.
     ``emit_drop_events``: also publish an ``EventMessage(event="dropped")`` per drop, so a
     drop shows in the run's log and not only in this process's counters.
     """
@@ -99,7 +119,7 @@ class Coordinator:
     def __init__(self, bus: Bus, run_id: str | RunKeys,
                  roster: Sequence[tuple[str, float]] | None = None, *,
                  vanish_grace_s: float = 0.0, roster_tol_s: float = 1e-6,
-                 emit_drop_events: bool = True) -> None:
+                 emit_drop_events: bool = True, timer: TimerFactory = thread_timer) -> None:
         if not (isinstance(vanish_grace_s, (int, float)) and math.isfinite(vanish_grace_s)
                 and vanish_grace_s >= 0):
             raise ConfigError(f"vanish_grace_s must be a number >= 0, got {vanish_grace_s!r}")
@@ -113,7 +133,8 @@ class Coordinator:
         self._draining = False
         self._handles: list[Handle] = []
         self._token: Handle | None = None
-        self._timers: dict[str, threading.Timer] = {}
+        self._timer = timer
+        self._timers: dict[str, PendingCall] = {}
         self._alive: set[str] = set()
         self._started = False
         self._closed = False
@@ -309,10 +330,8 @@ class Coordinator:
             self._alive.discard(vid)
             if self._grace > 0:
                 if vid not in self._timers:
-                    timer = threading.Timer(self._grace, self._guard(self._vanish), (vid,))
-                    timer.daemon = True
-                    self._timers[vid] = timer
-                    timer.start()
+                    vanish = self._guard(self._vanish)
+                    self._timers[vid] = self._timer(self._grace, lambda: vanish(vid))
                 return
         self._vanish(vid)
 

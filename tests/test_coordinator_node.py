@@ -226,11 +226,36 @@ def test_vanished_event_is_relayed_to_dependents(bus) -> None:
     assert tap.relays("d") == [c_plan] + tap.relays("b")
 
 
+class FakeTimers:
+    """A timer factory for the vanish grace: nothing fires until the test says so."""
+
+    class Pending:
+        def __init__(self, delay_s: float, fn) -> None:
+            self.delay_s, self.fn, self.cancelled = delay_s, fn, False
+
+        def cancel(self) -> None:
+            self.cancelled = True
+
+    def __init__(self) -> None:
+        self.started: list[FakeTimers.Pending] = []
+
+    def __call__(self, delay_s: float, fn) -> "FakeTimers.Pending":
+        pending = self.Pending(delay_s, fn)
+        self.started.append(pending)
+        return pending
+
+    def fire_due(self) -> int:
+        """Run every pending call that was not cancelled (the grace has passed); how many."""
+        due = [p for p in self.started if not p.cancelled]
+        self.started = []
+        for p in due:
+            p.fn()
+        return len(due)
+
+
 def test_vanish_grace_lets_a_late_exit_plan_win(bus) -> None:
-    coordinator, tap = start(bus, vanish_grace_s=0.05)
-    seen = threading.Event()
-    bus.subscribe(KEYS.event(), lambda k, p: seen.set()
-                  if EventMessage.decode(p).event == "vanished" else None)
+    timers = FakeTimers()
+    coordinator, tap = start(bus, vanish_grace_s=0.05, timer=timers)
     a = Agent(bus, "a", "N", 0.0).go()
     b = Agent(bus, "b", "N", 1.0).go()
     a.plan(0)
@@ -238,10 +263,35 @@ def test_vanish_grace_lets_a_late_exit_plan_win(bus) -> None:
     a.plan(1, status="exit")  # arrives after the token went, within the grace
     b.plan(0)
     b.vanish()  # no exit plan: vanished after the grace
-    assert seen.wait(2.0)
+    assert [(p.delay_s, p.cancelled) for p in timers.started] == [(0.05, True), (0.05, False)]
+    assert tap.events("vanished") == []  # the grace has not passed yet
+    assert timers.fire_due() == 1
     assert [e.vid for e in tap.events("vanished")] == ["b"]
     assert [e.vid for e in tap.events("left")] == ["a"]
     coordinator.close()
+
+
+def test_a_token_back_within_the_grace_cancels_the_vanishing(bus) -> None:
+    timers = FakeTimers()
+    coordinator, tap = start(bus, vanish_grace_s=0.5, timer=timers)
+    a = Agent(bus, "a", "N", 0.0).go()
+    a.plan(0)
+    a.vanish()
+    a.token = bus.liveliness_token(KEYS.alive("a"))  # back, e.g. a reconnected session
+    assert timers.fire_due() == 0
+    a.plan(1)
+    assert tap.events("vanished") == []
+    assert coordinator.counters.dropped == {}
+    coordinator.close()
+
+
+def test_close_cancels_a_pending_vanishing(bus) -> None:
+    timers = FakeTimers()
+    coordinator, tap = start(bus, vanish_grace_s=0.5, timer=timers)
+    Agent(bus, "a", "N", 0.0).go().vanish()
+    coordinator.close()
+    assert [p.cancelled for p in timers.started] == [True]
+    assert tap.events("vanished") == []
 
 
 def test_malformed_messages_are_counted_not_fatal(bus) -> None:
