@@ -8,7 +8,6 @@ import os
 import socket
 import struct
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -62,7 +61,7 @@ class WsClient:
     """Just enough of a WebSocket client to read the server's text frames."""
 
     def __init__(self, port: int):
-        self.sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=30)
         key = base64.b64encode(os.urandom(16)).decode()
         self.sock.sendall(
             f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
@@ -105,6 +104,11 @@ class WsClient:
                     topics |= {c["topic"] for c in msg["channels"]}
         return topics
 
+    def read_until_closed(self) -> None:
+        """Read until the server closes the connection (raises on the socket's timeout)."""
+        while self.sock.recv(65536):
+            pass
+
     def close(self):
         self.sock.close()
 
@@ -127,11 +131,12 @@ def listening_addresses(port: int) -> set[str]:
 def test_serves_on_loopback_and_shows_plans():
     port = free_port()
     keys = RunKeys("live1")
-    with InMemoryBus() as bus, Live(bus, keys, port) as live:
-        if Path("/proc/net/tcp").exists():
-            assert listening_addresses(port) == {"0100007F"}  # 127.0.0.1, nothing else
-        client = WsClient(port)
-        try:
+    client = None
+    try:
+        with InMemoryBus() as bus, Live(bus, keys, port) as live:
+            if Path("/proc/net/tcp").exists():
+                assert listening_addresses(port) == {"0100007F"}  # 127.0.0.1, nothing else
+            client = WsClient(port)
             first = client.advertised_until("/scene/vehicles")
             assert {"/scene/intersection", "/tf"} <= first
             bus.publish(keys.plan("v01"), plan("v01", 0).encode())
@@ -140,18 +145,15 @@ def test_serves_on_loopback_and_shows_plans():
             bus.publish(keys.relay("v02"), plan("v01", 1).encode())  # not a plan key
             bus.publish(keys.plan("v01"), plan("v01", 80, "exit").encode())
             assert "/cav/v01/state" in client.advertised_until("/cav/v01/state")
-        finally:
+        # stopped (serve_live returned): the server hangs up on its client, seen here as the
+        # end of the stream (the socket's timeout, 30 s, only bounds a hang). Not "the port
+        # refuses connections": foxglove-sdk closes its listener asynchronously after stop().
+        client.read_until_closed()
+    finally:
+        if client is not None:
             client.close()
     stats = live.result
     assert (stats.port, stats.plans, stats.undecodable, stats.vehicles) == (port, 3, 1, 1)
-    deadline = time.monotonic() + 5
-    while True:  # stopped: the port no longer accepts connections
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-        except OSError:
-            break
-        assert time.monotonic() < deadline, "the server still accepts connections"
-        time.sleep(0.05)
 
 
 def test_port_zero_picks_a_free_port():
