@@ -1,7 +1,7 @@
 """The local MPC: DPP, fast path = fresh solve, neighbour constraints on the APPLIED trajectory,
 exit speed, SOC bounds, fallback, relaxation tightness."""
 
-import math
+import dataclasses
 
 import numpy as np
 import pytest
@@ -173,8 +173,8 @@ def test_infeasible_state_gives_fallback_not_exception():
     assert ok.status == "optimal"
     r2 = mpc.solve(VehicleState(7, 1.4, 0.5 * M * 20.0**2, 0.6, 0.0, 0.0), TimeBounds.none(N))
     assert r2.status == "fallback_tail"
-    assert r2.first_input == pytest.approx(tuple(ok.inputs[1])) or math.isclose(
-        r2.first_input.primary_n, ok.inputs[1, 0])
+    # the tail shifted by one step: its first input is the previous plan's second, every force
+    assert dataclasses.astuple(r2.first_input) == pytest.approx(tuple(ok.inputs[1]), abs=1e-9)
 
 
 def test_impossible_time_bound_is_reported_as_slack():
