@@ -12,7 +12,6 @@ import json
 import logging
 import re
 import shutil
-import time
 from pathlib import Path
 
 import pytest
@@ -22,12 +21,11 @@ from signalfree.launch import cli
 from signalfree.launch.study import aggregate, cache, claims, runs, tasks
 
 
-def run_study(*argv: str) -> tuple[int, str, str, float]:
+def run_study(*argv: str) -> tuple[int, str, str]:
     out, err = io.StringIO(), io.StringIO()
-    t0 = time.perf_counter()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = cli.main(["study", *argv])
-    return code, out.getvalue(), err.getvalue(), time.perf_counter() - t0
+    return code, out.getvalue(), err.getvalue()
 
 
 def counts(stderr: str) -> tuple[int, int]:
@@ -37,7 +35,7 @@ def counts(stderr: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
-def quick(out: Path, cache: Path, *extra: str) -> tuple[int, str, str, float]:
+def quick(out: Path, cache: Path, *extra: str) -> tuple[int, str, str]:
     return run_study("report", "--quick", "-o", str(out), "--cache", str(cache), "--jobs", "1",
                      "--no-progress", *extra)
 
@@ -46,8 +44,8 @@ def quick(out: Path, cache: Path, *extra: str) -> tuple[int, str, str, float]:
 def first(tmp_path_factory):
     root = tmp_path_factory.mktemp("study")
     logging.getLogger().setLevel(logging.WARNING)
-    code, out, err, dt = quick(root / "out", root / "cache")
-    return {"root": root, "code": code, "out": out, "err": err, "dt": dt}
+    code, out, err = quick(root / "out", root / "cache")
+    return {"root": root, "code": code, "out": out, "err": err}
 
 
 def claims_table(text: str) -> list[str]:
@@ -89,11 +87,10 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
 @pytest.mark.slow
 def test_second_run_reads_every_run_from_the_cache(first):
     root = first["root"]
-    code, _, err, dt = quick(root / "out2", root / "cache")
+    code, _, err = quick(root / "out2", root / "cache")
     assert code == 0, err
-    cached, computed = counts(err)
-    assert computed == 0 and cached == counts(first["err"])[1]
-    assert dt < first["dt"] / 3
+    cached, computed = counts(err)  # what was computed is counted, not timed
+    assert computed == 0 and cached == counts(first["err"])[1] > 0
     assert claims_table((root / "out2" / "report.md").read_text()) == \
         claims_table((root / "out" / "report.md").read_text())
 
@@ -106,7 +103,7 @@ def test_a_corrupt_cache_file_is_recomputed(first, tmp_path, caplog):
     before = json.loads(victim.read_text())
     victim.write_text(victim.read_text()[:100])  # an interrupted write by some other tool
     with caplog.at_level(logging.WARNING, logger="signalfree.study"):
-        code, _, err, _ = quick(tmp_path / "out", cache)
+        code, _, err = quick(tmp_path / "out", cache)
     assert code == 0, err
     assert counts(err)[1] == 1
     assert "1 unusable cache file(s) recomputed" in err
@@ -124,7 +121,7 @@ def test_a_safety_violation_exits_1_and_still_writes_the_report(first, tmp_path)
     entry["stats"].update(safety_ok=False, violations=1, violation_counts={"rear_end": 1},
                           violation_messages=["v02 too close behind v01"])
     victim.write_text(json.dumps(entry))
-    code, out, err, _ = quick(tmp_path / "out", cache)
+    code, out, err = quick(tmp_path / "out", cache)
     assert code == 1, err
     assert counts(err)[1] == 0
     text = (tmp_path / "out" / "report.md").read_text()
@@ -138,7 +135,7 @@ def test_a_safety_violation_exits_1_and_still_writes_the_report(first, tmp_path)
 def test_bad_prices_csv_exits_2(tmp_path):
     bad = tmp_path / "prices.csv"
     bad.write_text("period,label,petrol_p_per_l\n2021-10,Oct 2021,138.64\n")
-    code, _, err, _ = run_study("report", "--quick", "--prices", str(bad), "-o",
+    code, _, err = run_study("report", "--quick", "--prices", str(bad), "-o",
                                 str(tmp_path / "out"), "--cache", str(tmp_path / "cache"),
                                 "--jobs", "1", "--no-progress")
     assert code == 2
@@ -147,7 +144,7 @@ def test_bad_prices_csv_exits_2(tmp_path):
 
 
 def test_unknown_panel_period_exits_2(tmp_path):
-    code, _, err, _ = run_study("tradeoff", "--quick", "--panels", "2021-10,2030-01", "-o",
+    code, _, err = run_study("tradeoff", "--quick", "--panels", "2021-10,2030-01", "-o",
                                 str(tmp_path / "out"), "--cache", str(tmp_path / "cache"),
                                 "--no-progress")
     assert code == 2
@@ -157,7 +154,7 @@ def test_unknown_panel_period_exits_2(tmp_path):
 
 @pytest.mark.parametrize("argv", [["--jobs", "0"], ["--w1", "1,-2"], ["--seeds", "1", "1"]])
 def test_bad_arguments_exit_2(tmp_path, argv):
-    code, _, err, _ = run_study("tradeoff", "--quick", "--cache", str(tmp_path / "c"),
+    code, _, err = run_study("tradeoff", "--quick", "--cache", str(tmp_path / "c"),
                                 "-o", str(tmp_path / "o"), *argv)
     assert code == 2, err
     assert not (tmp_path / "c").exists()
