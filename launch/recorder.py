@@ -2,8 +2,9 @@
 
 :class:`Recorder` is the logic, over any :class:`~signalfree.common.bus.Bus` (an
 ``InMemoryBus`` in unit tests and in-process runs). :func:`main` is the process: it connects to
-the router, records until SIGTERM/SIGINT or until every expected CAV's exit plan is in the
-log, then closes the log cleanly (summary and footer written).
+the router, records until SIGTERM/SIGINT or until every expected CAV's end is in the log (its
+exit plan, or the coordinator's ``vanished`` event for a CAV that crashed), then closes the log
+cleanly (summary and footer written).
 
 Each message is written on the topic of its full key expression with
 
@@ -23,7 +24,7 @@ Use::
 
     with InMemoryBus() as bus, LogWriter(path) as log, Recorder(bus, RunKeys("r1"), log) as rec:
         ...                                   # the run publishes on bus
-        rec.wait_for_exits(n_cavs, timeout_s=60)
+        rec.wait_for_ends(n_cavs, timeout_s=60)   # exits and vanishings
     # or, as a process:
     main(RecorderConfig(endpoint="tcp/127.0.0.1:7447", run_id="r1", out=Path("r1.mcap"),
                         expected_exits=12))
@@ -52,11 +53,13 @@ from signalfree.common.errors import (
     SignalfreeError,
 )
 from signalfree.common.keys import RunKeys, check_id
-from signalfree.common.messages import STATUS_EXIT, PlanMessage, decode_message
-from signalfree.launch.recording import META_PARAMS, META_SCENARIO, LogWriter
+from signalfree.common.messages import STATUS_EXIT, EventMessage, PlanMessage, decode_message
+from signalfree.common.signals import SignalStop
+from signalfree.common.vocabulary import EventName
 from signalfree.common.zenoh_bus import ZenohBus
 from signalfree.common.zenoh_config import check_endpoint, client_config
-from signalfree.common.signals import SignalStop
+from signalfree.coordinator.exchange import SOURCE as COORDINATOR
+from signalfree.launch.recording import META_PARAMS, META_SCENARIO, LogWriter
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +79,9 @@ class Recorder:
 
     ``counts``: messages per kind (``plan``, ``event``, ..., and ``undecodable``).
     ``exited``: the vids whose exit plan (status ``exit``, on their own ``plan`` key; relayed
-    copies do not count) has been written. Thread-safe: the bus may call from any thread.
+    copies do not count) has been written. ``vanished``: the vids the coordinator declared
+    vanished (its ``vanished`` event on ``keys.event()``; relayed copies do not count).
+    Thread-safe: the bus may call from any thread.
     """
 
     def __init__(self, bus: Bus, keys: RunKeys, writer: LogWriter, *, mode: str = "sim",
@@ -91,6 +96,7 @@ class Recorder:
         self._cond = threading.Condition(threading.RLock())  # RLock: signal handlers notify
         self._counts: dict[str, int] = {}
         self._exited: set[str] = set()
+        self._vanished: set[str] = set()
         self._last_sim_ns = 0
         self._interrupted = False
         self._recording = False
@@ -128,7 +134,7 @@ class Recorder:
     # -- the handler -------------------------------------------------------------------
     def _on_message(self, key: str, payload: bytes) -> None:
         wall = self._wall_ns()
-        kind, t_ns, exit_vid = UNDECODABLE, None, None
+        kind, t_ns, exit_vid, vanished_vid = UNDECODABLE, None, None, None
         try:
             msg = decode_message(payload)
         except (MessageError, SchemaVersionError) as exc:
@@ -143,6 +149,9 @@ class Recorder:
                 if (isinstance(msg, PlanMessage) and msg.status == STATUS_EXIT
                         and key == self.keys.plan(msg.vid)):
                     exit_vid = msg.vid
+                elif (isinstance(msg, EventMessage) and msg.event == EventName.VANISHED
+                        and msg.source == COORDINATOR and key == self.keys.event()):
+                    vanished_vid = msg.vid
         with self._cond:
             if not self._recording:
                 self.dropped_after_stop += 1
@@ -158,6 +167,8 @@ class Recorder:
             self._counts[kind] = self._counts.get(kind, 0) + 1
             if exit_vid is not None:
                 self._exited.add(exit_vid)
+            if vanished_vid is not None:
+                self._vanished.add(vanished_vid)
             self._cond.notify_all()
 
     # -- queries -----------------------------------------------------------------------
@@ -186,6 +197,17 @@ class Recorder:
         with self._cond:
             return len(self._exited)
 
+    @property
+    def vanished(self) -> frozenset[str]:
+        with self._cond:
+            return frozenset(self._vanished)
+
+    @property
+    def ends(self) -> int:
+        """CAVs that are done, either way: exited or vanished."""
+        with self._cond:
+            return len(self._exited | self._vanished)
+
     def wait_for_exits(self, n: int, timeout_s: float | None = None) -> bool:
         """Block until ``n`` distinct CAVs' exit plans are written. False on timeout or
         :meth:`interrupt`."""
@@ -193,6 +215,13 @@ class Recorder:
             self._cond.wait_for(lambda: len(self._exited) >= n or self._interrupted,
                                 timeout=timeout_s)
             return len(self._exited) >= n
+
+    def wait_for_ends(self, n: int, timeout_s: float | None = None) -> bool:
+        """Block until ``n`` distinct CAVs have ended (exit plan written, or declared vanished
+        by the coordinator). False on timeout or :meth:`interrupt`."""
+        with self._cond:
+            self._cond.wait_for(lambda: self.ends >= n or self._interrupted, timeout=timeout_s)
+            return self.ends >= n
 
     def wait_for_messages(self, n: int, timeout_s: float | None = None) -> bool:
         """Block until ``n`` messages (of any kind) are written. False on timeout/interrupt."""
@@ -230,9 +259,10 @@ class RecorderConfig:
 
     ``scenario`` and ``params`` become the metadata records of those names (strings only:
     build them with ``recording.scenario_metadata``). ``expected_exits``: stop once that many
-    CAVs' exit plans are recorded (None: run until SIGTERM/SIGINT). ``timeout_s``: give up
-    waiting for them after this long [s, wall] (None: never). ``allow_hostname`` is for
-    docker-compose only (``tcp/router:7447``).
+    CAVs have ended, by their exit plan or the coordinator's ``vanished`` event (None: run until
+    SIGTERM/SIGINT). ``timeout_s``: give up waiting for them after this long [s, wall] (None:
+    never). ``flush_interval_s``: the log's ``LogWriter.flush_interval_s`` [s, wall].
+    ``allow_hostname`` is for docker-compose only (``tcp/router:7447``).
     """
 
     endpoint: str
@@ -285,10 +315,13 @@ def main(config: RecorderConfig) -> int:
                 recorder.wait_for_interrupt()
                 done = False
             else:
-                done = recorder.wait_for_exits(config.expected_exits, config.timeout_s)
+                done = recorder.wait_for_ends(config.expected_exits, config.timeout_s)
         counts = json.dumps(recorder.counts, sort_keys=True)
+    vanished = len(recorder.vanished - recorder.exited)
     why = (f"signal {signals.received}" if signals.received is not None
-           else "all exits recorded" if done else "timed out waiting for exits")
+           else "timed out waiting for exits" if not done
+           else "all exits recorded" if not vanished
+           else f"all exits recorded, {vanished} CAV(s) vanished")
     print(f"recorder done ({why}): {recorder.total} message(s) {counts}, "
           f"{recorder.exits} exit(s), {recorder.undecodable} undecodable -> {config.out}",
           flush=True)

@@ -19,10 +19,12 @@ from signalfree.common.messages import AnnounceMessage, AssignMessage, EventMess
 from signalfree.launch.recording import LogReader, LogWriter, metadata_values, scenario_metadata
 from signalfree.common.zenoh_bus import ZenohBus, open_router
 from signalfree.common.zenoh_config import client_config
+from signalfree.common.vocabulary import EventName
+from signalfree.coordinator.exchange import SOURCE as COORDINATOR
 from signalfree.launch.recorder import UNDECODABLE, Recorder, RecorderConfig
 
 KEYS = RunKeys("rrc")
-TIMEOUT_S = 10.0
+TIMEOUT_S = 30.0  # a safety net on waits for events, never a trigger
 
 
 class FakeClock:
@@ -169,6 +171,23 @@ def test_wait_for_exits(tmp_path: Path) -> None:
         assert not rec.wait_for_exits(3, timeout_s=TIMEOUT_S)  # woken, not satisfied
     with LogReader(path) as log:
         assert log.topics()[KEYS.plan("v1")] == 2
+
+
+def test_a_vanished_cav_ends_like_an_exit(tmp_path: Path) -> None:
+    def vanished(vid: str, source: str = COORDINATOR) -> bytes:
+        return EventMessage(event=EventName.VANISHED, vid=vid, t=2.0, source=source,
+                            detail={"k": 3}).encode()
+
+    path = tmp_path / "rec.mcap"
+    with InMemoryBus() as bus, LogWriter(path, clock=FakeClock()) as writer, \
+            Recorder(bus, KEYS, writer) as rec:
+        bus.publish(KEYS.plan("v1"), plan("v1", 80, 16.0, "exit").encode())
+        bus.publish(KEYS.relay("v3"), vanished("v2"))  # a relayed copy does not count
+        bus.publish(KEYS.event(), vanished("v2", source="v3"))  # nor an agent's report
+        assert rec.ends == 1 and not rec.wait_for_ends(2, timeout_s=0)
+        bus.publish(KEYS.event(), vanished("v2"))
+        assert rec.vanished == {"v2"} and rec.exited == {"v1"}
+        assert rec.wait_for_ends(2, timeout_s=0) and not rec.wait_for_exits(2, timeout_s=0)
 
 
 def test_recorder_rejects_an_unknown_mode(tmp_path: Path) -> None:
