@@ -12,7 +12,8 @@ fleet) deterministically and writes one MCAP log. The pieces:
 3. The recorder, then the agents, then the coordinator are started; each waits for readiness
    through liveliness tokens, never a sleep (agents announce themselves only once the
    coordinator's token is there, so none of them solves while the others are still starting).
-4. Agents exit after L+S; the recorder closes the log once every exit is recorded.
+4. Agents exit after L+S; the recorder closes the log once every CAV's end is recorded (its
+   exit plan, or the coordinator's ``vanished`` event for one that crashed).
 5. The summary is computed from the log itself (``launch/analysis/summary.py``, on the log's
    assessment) and printed; the exit
    code is 0, or 1 if the safety verdict found a violation (2: bad input, 3: other failure).
@@ -36,6 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 log = logging.getLogger(__name__)
+
+RECORDER_END_TIMEOUT_S = 60.0  # [s wall] safety net for the recorder's own stop
 
 BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
             "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
@@ -72,9 +75,12 @@ class RunConfig:
     progress: bool = True
     foxglove_port: int | None = None
     overwrite: bool = False
-    kill_after: dict = field(default_factory=dict)  # tests: {vid: k} kill -9 that agent at k
-    kill_recorder_after_s: float | None = None  # tests: kill -9 the recorder this long [s,
-    # wall] after the first plan
+    # Fault injection (tests). kill_after: {vid: k}, that agent SIGKILLs itself right after
+    # publishing its plan of step k (AgentConfig.crash_at_k). kill_recorder_at_plans: the
+    # launcher kills -9 the recorder once the log on disk holds at least this many plans.
+    kill_after: dict = field(default_factory=dict)
+    kill_recorder_at_plans: int | None = None
+    recorder_flush_interval_s: float = 1.0  # [s wall] RecorderConfig.flush_interval_s
     measure_relay: bool = False  # benchmarks: receipt time of every plan and of its relays
     sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
 
@@ -271,7 +277,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 endpoint=router.endpoint, run_id=config.run_id, out=config.out, mode=mode,
                 scenario=scenario_record(sc, params),
                 params=params_record(params, mode=mode, extra={"run_id": config.run_id}),
-                expected_exits=n, timeout_s=config.timeout_s, overwrite=config.overwrite)
+                expected_exits=n, timeout_s=config.timeout_s, overwrite=config.overwrite,
+                flush_interval_s=config.recorder_flush_interval_s)
             procs["recorder"] = ctx.Process(target=_recorder_target, args=(rec_cfg,),
                                             name="recorder")
             procs["recorder"].start()
@@ -284,8 +291,6 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                 desc="signalfree run", file=sys.stderr, leave=False,
                                 disable=None)  # None: off when stderr is not a terminal
                 watch.on_plan = lambda msg: progress.update(1)
-            if config.kill_after:
-                _arm_kills(watch, config.kill_after, procs)
             # real time: sim time 0 is once every agent is likely up (they start one by one)
             epoch = time.time() + 1.0 + 0.3 * n if config.realtime else 0.0
             params_dict = params.to_dict()
@@ -295,7 +300,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
             for v in sc.vehicles:
                 spec = AgentSpec.of(sc, v.vid)
                 cfg = AgentConfig(router.endpoint, config.run_id, spec, params_dict,
-                                  config.realtime, epoch)
+                                  config.realtime, epoch,
+                                  crash_at_k=config.kill_after.get(v.vid))
                 p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{v.vid}")
                 t0 = time.perf_counter()
                 p.start()
@@ -314,18 +320,10 @@ def main(config: RunConfig) -> tuple[dict, int]:
             procs["coordinator"].start()
             if not watch.wait(lambda: keys.coordinator_alive() in watch.alive, 30.0):
                 raise SignalfreeError("the coordinator did not become ready")
-            if config.kill_recorder_after_s is not None:
-                watch.wait(lambda: watch.plans > 0, config.timeout_s)
-                t_first = min(watch.seen_at.values())
-                threading.Event().wait(  # a test hook: a delay is its point
-                    max(0.0, t_first + config.kill_recorder_after_s - time.perf_counter()))
-                t_kill = time.perf_counter()
-                os.kill(procs["recorder"].pid, 9)
-                with watch.cond:
-                    stats["killed_recorder"] = {
-                        "plans_seen": watch.plans,
-                        "plans_seen_2s_before": sum(1 for t in watch.seen_at.values()
-                                                    if t <= t_kill - 2.0)}
+            if config.kill_recorder_at_plans is not None:
+                stats["killed_recorder"] = _kill_recorder_once_logged(
+                    watch, procs["recorder"], config.out, n, config.kill_recorder_at_plans,
+                    config.timeout_s)
             deadline = time.monotonic() + config.timeout_s
             for vid in [v.vid for v in sc.vehicles]:
                 procs[vid].join(max(0.0, deadline - time.monotonic()))
@@ -337,13 +335,13 @@ def main(config: RunConfig) -> tuple[dict, int]:
             failed = {v: procs[v].exitcode for v in procs
                       if v not in ("recorder", "coordinator") and procs[v].exitcode not in (0,)}
             stats["agent_exitcodes"] = failed
-            # the recorder stops by itself once every exit is recorded; if a CAV vanished,
-            # stop it once every exit that was published has been seen here
-            clean = n - len(failed)
-            if config.kill_recorder_after_s is None:
-                watch.wait(lambda: len(watch.exits) >= clean, 30.0)
-                procs["recorder"].join(10.0 if not failed else 2.0)
+            # the recorder stops by itself once every CAV's end is recorded: its exit plan, or
+            # the coordinator's "vanished" event; the wait is only a safety net
+            if config.kill_recorder_at_plans is None:
+                procs["recorder"].join(0.0 if hung else RECORDER_END_TIMEOUT_S)
+                stats["recorder_terminated"] = procs["recorder"].is_alive()
                 if procs["recorder"].is_alive():
+                    log.error("the recorder had not recorded every CAV's end; stopping it")
                     procs["recorder"].terminate()
                     procs["recorder"].join(10.0)
         finally:
@@ -388,19 +386,67 @@ def summarise_log(path: Path, price_point) -> dict:
                          log_truncated=run.truncated)
 
 
-def _arm_kills(watch: _Watch, kill_after: dict, procs: dict) -> None:
-    """Tests: kill -9 agent ``vid`` once its plan of step k has been seen."""
-    previous = watch.on_plan
+def _kill_recorder_once_logged(watch: _Watch, recorder, path: Path, n_cavs: int, n_plans: int,
+                               timeout_s: float) -> dict:
+    """Fault injection (tests): kill -9 the recorder once its log on disk holds ``n_plans``
+    plans. Checked whenever a plan arrives and the file has grown (a flush), with the
+    truncated-log reader every log tool uses (``launch/logs.open_log``). Returns what
+    happened: ``killed`` (the recorder died of this SIGKILL), ``exitcode``, ``plans_on_disk``
+    (the (vid, k) of every plan in the log just before the kill) and a ``note`` when it did
+    not happen."""
+    from signalfree.common.errors import ConfigError, LogError
+    from signalfree.launch.logs import open_log
 
-    def on_plan(msg) -> None:
-        if previous is not None:
-            previous(msg)
-        k = kill_after.get(msg.vid)
-        if k is not None and msg.k >= k and msg.vid in procs and procs[msg.vid].is_alive():
-            os.kill(procs[msg.vid].pid, 9)
-            kill_after.pop(msg.vid, None)
+    deadline = time.monotonic() + timeout_s
+    seen, size, on_disk = 0, -1, []
+    while True:
+        with watch.cond:
+            # a new plan, or none will come any more (every exit seen), or the safety timeout
+            watch.cond.wait_for(lambda: watch.plans > seen or len(watch.exits) >= n_cavs,
+                                timeout=max(0.0, deadline - time.monotonic()))
+            seen, finished = watch.plans, len(watch.exits) >= n_cavs
+        try:
+            now_size = path.stat().st_size
+        except FileNotFoundError:
+            now_size = size
+        if now_size != size:  # the recorder flushed: read what is on disk now
+            size, on_disk = now_size, []
+            try:
+                with open_log(path) as run:
+                    on_disk = [(vid, m.k) for vid, ms in run.plans.items() for m in ms]
+            except (ConfigError, LogError) as exc:
+                log.warning("reading %s while it is written: %s", path, exc)
+        if len(on_disk) >= n_plans:
+            break
+        if finished or time.monotonic() >= deadline or not recorder.is_alive():
+            return {"killed": False, "exitcode": recorder.exitcode,
+                    "plans_on_disk": sorted(on_disk),
+                    "note": f"the log never held {n_plans} plans while the recorder ran "
+                            f"({len(on_disk)} on disk)"}
+    report = _kill_process(recorder, "recorder")
+    return {**report, "plans_on_disk": sorted(on_disk)}
 
-    watch.on_plan = on_plan
+
+def _kill_process(proc, name: str) -> dict:
+    """SIGKILL ``proc`` unless it has already exited (never raises); wait for it and report:
+    ``killed`` is True only if it died of the signal."""
+    import signal
+
+    note = None
+    if proc.exitcode is None:
+        try:
+            proc.kill()
+        except ProcessLookupError:  # exited between the check and the kill
+            pass
+        proc.join(10.0)
+    else:
+        note = f"the {name} had already exited"
+    killed = proc.exitcode == -signal.SIGKILL
+    if not killed and note is None:
+        note = f"the {name} exited by itself (exit code {proc.exitcode}) before the kill"
+    if note is not None:
+        log.warning("kill -9 %s: %s", name, note)
+    return {"killed": killed, "exitcode": proc.exitcode, "note": note}
 
 
 def _start_foxglove(bus, keys, config: RunConfig):

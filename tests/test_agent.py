@@ -45,3 +45,17 @@ def test_bad_relays_are_dropped_and_counted_not_raised():
         bus.publish(KEYS.assign("v02"), b"junk")
         assert c.stats.dropped == {"undecodable": 2, "unexpected_sender": 1, "out_of_order": 1}
         assert not c.ready()  # still waiting for v01's plans, but alive
+
+
+def test_crash_at_k_is_validated():
+    import pytest
+
+    from signalfree.common.errors import ConfigError
+    from signalfree.vehicle_agent.agent import AgentConfig
+
+    spec = AgentSpec("v01", "cv", "N", 0.0, 10.0)
+    assert AgentConfig("tcp/127.0.0.1:7447", "r1", spec, {}).crash_at_k is None
+    assert AgentConfig("tcp/127.0.0.1:7447", "r1", spec, {}, crash_at_k=20).crash_at_k == 20
+    for bad in (-1, 1.5, True, "20"):
+        with pytest.raises(ConfigError, match="crash_at_k"):
+            AgentConfig("tcp/127.0.0.1:7447", "r1", spec, {}, crash_at_k=bad)

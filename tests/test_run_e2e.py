@@ -102,25 +102,40 @@ def test_in_process_run_is_bit_identical_to_the_distributed_run(runs):
 
 
 def test_killed_recorder_leaves_a_readable_log(tmp_path):
-    sc, out, summary, code = run(tmp_path, 4, n=20, kill_recorder_after_s=3.0)
-    seen = summary["_stats"]["killed_recorder"]
+    # kill -9 once the log on disk holds 100 of the run's 20 x 81 plans; flushed every 0.1 s,
+    # while the run's solves alone take seconds, so the trigger comes long before the end
+    sc, out, summary, code = run(tmp_path, 4, n=20, kill_recorder_at_plans=100,
+                                 recorder_flush_interval_s=0.1)
+    kill = summary["_stats"]["killed_recorder"]
+    assert kill["killed"], kill
+    durable = {tuple(vk) for vk in kill["plans_on_disk"]}
+    assert len(durable) >= 100
     with LogReader(out) as reader:
         assert reader.truncated
-        n_plans = sum(1 for r in reader.messages() if r.topic.endswith("/plan"))
         metadata = reader.metadata()
-    # chunks are flushed at least once a second: everything the launcher had seen two seconds
-    # before the kill -9 (one for the flush, one for a loaded recorder's lag) is in the log
-    assert n_plans >= seen["plans_seen_2s_before"] > 0
+    after = {(m.vid, m.k) for ms in plans_of(out).values() for m in ms}
+    assert durable <= after  # every plan on disk before the kill is still in the log
+    assert summary["log_truncated"]
     assert "scenario" in metadata and "params" in metadata
 
 
 def test_vanished_predecessor_does_not_block_its_followers(tmp_path):
+    # v01 SIGKILLs itself right after publishing its plan of step 20 (AgentConfig.crash_at_k)
     sc, out, summary, code = run(tmp_path, 5, n=6, kill_after={"v01": 20})
+    assert summary["run"]["agent_exitcodes"] == {"v01": -9}
+    assert not summary["_stats"]["recorder_terminated"]  # it stopped at every CAV's end
     plans = plans_of(out)
-    assert plans["v01"][-1].status != "exit"  # it was killed
+    v01 = [m.k for m in plans["v01"]]
+    assert v01 == list(range(len(v01))) and v01[-1] <= 20  # its last plan may die with it
+    assert plans["v01"][-1].status != "exit"
     others = [v.vid for v in sc.vehicles if v.vid != "v01"]
     assert all(plans[v][-1].status == "exit" for v in others)
+    assert all([m.k for m in plans[v]] == list(range(P.road.exit_step + 1)) for v in others)
     with LogReader(out) as reader:
+        assert not reader.truncated  # the recorder stopped by itself: every CAV's end logged
         events = [decode_message(r.payload) for r in reader.messages()
                   if r.topic.endswith("/coord/event")]
-    assert any(e.event == "vanished" and e.vid == "v01" for e in events)
+    vanished = [e for e in events if e.event == "vanished"]
+    assert [e.vid for e in vanished] == ["v01"]
+    assert vanished[0].detail["k"] <= v01[-1]
+    assert summary["safety"]["ok"], summary["safety"]["violations"]

@@ -36,7 +36,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from signalfree.common.bus import Bus
-from signalfree.common.errors import MessageError
+from signalfree.common.errors import ConfigError, MessageError
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import (
     STATUS_EXIT,
@@ -283,6 +283,15 @@ class AgentConfig:
     wall_epoch_s: float = 0.0  # real time (time.time()) at sim time 0, for real-time mode
     wait_timeout_s: float = 120.0  # [s wall] longest wait for a predecessor before giving up
     allow_hostname: bool = False  # docker-compose only
+    # Fault injection (tests): SIGKILL this process right after its plan of step k is handed
+    # to the bus, as a crash would; None: never. Whether that last plan leaves the process
+    # before the kill is up to Zenoh's transmit queue.
+    crash_at_k: int | None = None
+
+    def __post_init__(self) -> None:
+        k = self.crash_at_k
+        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
+            raise ConfigError(f"crash_at_k must be an integer >= 0 or None, got {k!r}")
 
 
 def main(config: AgentConfig) -> int:
@@ -328,7 +337,17 @@ def main(config: AgentConfig) -> int:
                     return 3
                 if realtime:
                     time.sleep(max(0.0, wall_of(core.ctl.state.t_s) - time.time()))
-                core.advance()
+                plan = core.advance()
+                if plan.k == config.crash_at_k:
+                    _crash(spec.vid, plan.k)
         finally:
             core.stop()
     return 0
+
+
+def _crash(vid: str, k: int) -> None:
+    """Fault injection: die as a ``kill -9`` would, with no clean-up of any kind."""
+    import signal
+
+    log.warning("%s: crash_at_k=%d reached: SIGKILL to itself", vid, k)
+    os.kill(os.getpid(), signal.SIGKILL)
