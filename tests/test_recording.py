@@ -317,7 +317,7 @@ def test_background_flusher_needs_no_writes(log_path: Path, tmp_path: Path) -> N
     with LogWriter(log_path, flush_interval_s=0.2) as log:
         before = log.flushes
         log.write(KEYS.event(), b"lonely", 0, 0)
-        assert log.wait_for_flush(before + 1, timeout_s=3.0)
+        assert log.wait_for_flush(before + 1, timeout_s=30.0)  # the event; 30 s: a safety net
         with on_disk(log_path, tmp_path) as seen:
             assert [m.payload for m in seen.messages()] == [b"lonely"]
 

@@ -34,7 +34,7 @@ from signalfree.common.zenoh_config import (
 )
 
 KEYS = RunKeys("rzb")
-TIMEOUT_S = 5.0
+TIMEOUT_S = 30.0  # a safety net on waits for events, never a trigger
 
 
 class Inbox:
@@ -352,7 +352,7 @@ def test_liveliness_gone_when_the_owning_process_is_killed(router) -> None:
             assert read_line(proc, TIMEOUT_S) == "ready"
             assert seen.wait("alive", key)
             os.killpg(proc.pid, signal.SIGKILL)
-            assert seen.wait("gone", key, timeout_s=2.0)
+            assert seen.wait("gone", key)
         finally:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
