@@ -5,16 +5,17 @@ Every error this project raises on purpose derives from :class:`SignalfreeError`
 
     SignalfreeError
     ├── ConfigError (ValueError)        bad parameters, unknown keys, bad scenario or CLI input
+    │   └── UnknownKeyError             a configuration key the target does not define
     ├── MessageError (ValueError)       a bus message that does not decode or has the wrong schema
-    ├── LogError                        an MCAP log that cannot be used
-    │   ├── NotALogError (ValueError)   not an MCAP file at all
-    │   ├── SchemaVersionError          written by a newer schema than this software reads
-    │   │                               (also a MessageError: a message of a newer schema)
-    │   └── MissingTopicError (KeyError)
-    └── SolverError (RuntimeError)      a failure the control loop could not absorb (never raised
-                                        out of the loop itself: see vehicle_agent.mpc)
+    └── LogError                        an MCAP log that cannot be used
+        ├── NotALogError (ValueError)   not an MCAP file at all
+        ├── SchemaVersionError          written by a newer schema than this software reads
+        │                               (also a MessageError: a message of a newer schema)
+        └── MissingTopicError (KeyError)
 
-A truncated log is not an error: readers recover its complete part and say so.
+A truncated log is not an error: readers recover its complete part and say so. Nor is a failed
+or infeasible MPC solve: ``LocalMpc.solve`` returns a fallback plan with its status
+(``docs/models.md`` §7).
 """
 
 from __future__ import annotations
@@ -62,7 +63,3 @@ class MissingTopicError(LogError, KeyError):
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0]) if self.args else ""
-
-
-class SolverError(SignalfreeError, RuntimeError):
-    """The optimiser could not be built or used at all (not a single failed solve)."""

@@ -15,7 +15,7 @@ import types
 
 import pytest
 
-from signalfree.common.errors import LogError, MessageError, SolverError, UnknownKeyError
+from signalfree.common.errors import LogError, MessageError, SignalfreeError, UnknownKeyError
 from signalfree.common.params import Params
 from signalfree.common.version import __version__
 from signalfree.launch import cli
@@ -120,7 +120,7 @@ def _raise(exc: BaseException):
     (_raise(UnknownKeyError("params.road", ["foo"], ["ds_m"])), 2, "UnknownKeyError: "),
     (_raise(LogError("run.mcap: no summary")), 2, "LogError: run.mcap: no summary"),
     (_raise(MessageError("bad payload")), 2, "MessageError: bad payload"),
-    (_raise(SolverError("clarabel missing")), 3, "SolverError: clarabel missing"),
+    (_raise(SignalfreeError("no usable solver")), 3, "SignalfreeError: no usable solver"),
     (_raise(ValueError("boom\nsecond line")), 3, "InternalError: ValueError: boom second line"),
     (_raise(KeyboardInterrupt()), 130, "interrupted"),
 ])
