@@ -74,9 +74,7 @@ class AgentSpec:
 
 @dataclass
 class AgentStats:
-    dropped: Counter = field(default_factory=Counter)
-    statuses: Counter = field(default_factory=Counter)
-    events: list = field(default_factory=list)
+    dropped: Counter = field(default_factory=Counter)  # messages dropped, by reason
 
 
 class AgentCore:
@@ -99,7 +97,6 @@ class AgentCore:
         self.changed = threading.Condition()  # notified on every message that may unblock
         self._handles: list = []
         self._token = None
-        self.last_plan: PlanMessage | None = None
         self._early: list = []  # relayed messages that arrived before the assignment
         self.entered = False  # the entry hold has been decided
         self.hold_s_applied = 0.0
@@ -182,7 +179,6 @@ class AgentCore:
             track = self.tracks.get(msg.vid)
             if track is not None:
                 track.mark_vanished()
-                self.stats.events.append(msg)
                 log.warning("%s: predecessor %s vanished; treating it as stopped at its "
                             "last position for %.1f s", self.spec.vid, msg.vid, self.hold_s)
                 self.bus.publish(self.keys.event(), EventMessage(
@@ -252,7 +248,6 @@ class AgentCore:
                               used=())
             self.bus.publish(self.keys.plan(self.spec.vid), msg.encode())
             self.done = True
-            self.last_plan = msg
             return msg
         with self.changed:
             prov = build_bounds(state, self.p, leader=self._track(a.leader),
@@ -260,13 +255,11 @@ class AgentCore:
                                 opposite=self._track(a.opposite), latest=self.realtime)
         step = self.ctl.step(prov.bounds)
         r = step.result
-        self.stats.statuses[r.status] += 1
         msg = PlanMessage(**common, pred_t=tuple(map(float, r.pred_t_s)),
                           pred_E=tuple(map(float, r.pred_energy_j)), solve_ms=r.solve_ms,
                           status=r.status, used=prov.used, relax_gap=r.relax_gap,
                           slack_s=r.slack_s)
         self.bus.publish(self.keys.plan(self.spec.vid), msg.encode())
-        self.last_plan = msg
         return msg
 
 
