@@ -95,7 +95,7 @@ class MpcResult:
     solves: int  # 1 + re-linearisations
     relax_gap: float  # max ζ_j·(v_j+v_{j+1})/2 − 1 over the in-road steps of this plan
     slack_s: float  # largest time-bound violation left in the plan [s]
-    inputs: np.ndarray = field(repr=False, default=None)  # (N, 3) planned forces [N]
+    inputs: np.ndarray = field(repr=False)  # (N, 3) planned forces [N]
 
 
 def _set_value(param: cp.Parameter, value) -> None:
@@ -136,18 +136,6 @@ class LocalMpc:
         self._floor_kj = 0.5 * self.mass * sv.linearisation_floor_mps**2 / KJ
         self._prev: MpcResult | None = None
         self._prev_k: int | None = None
-
-    def seed_previous_plan(self, k: int, pred_energy_j, inputs=None) -> None:
-        """Make the plan of step ``k`` (its predicted E from k, [J]) the warm reference.
-
-        Used to re-run a recorded step exactly (``signalfree replay --check``): the linearisation
-        reference of step k+1 is the plan of step k shifted. ``inputs`` (N, 3) [N], if known,
-        also allows the tail fallback."""
-        e = np.asarray(pred_energy_j, dtype=float)
-        nan = np.full(self.N, np.nan)
-        self._prev = MpcResult(STATUS_OPTIMAL, StepInput(0.0), np.full(e.size, np.nan), e, nan, 0.0,
-                               0.0, 0, 0, 0.0, 0.0, inputs)
-        self._prev_k = k
 
     def reset(self) -> None:
         """Forget the previous plan (a new trip)."""
@@ -395,7 +383,7 @@ class LocalMpc:
         """The tail of the previous plan if it still covers this step, else hard braking."""
         prev, road = self._prev, self.p.road
         nan = np.full(self.N, np.nan)
-        if prev is not None and prev.inputs is not None and self._prev_k is not None:
+        if prev is not None and self._prev_k is not None:
             shift = state.k - self._prev_k
             if 0 < shift < self.N and prev.status not in (STATUS_FALLBACK_BRAKE,):
                 inputs = np.vstack([prev.inputs[shift:],
