@@ -54,6 +54,7 @@ from typing import Any
 from signalfree.common.errors import ConfigError
 from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
 from signalfree.common.version import __version__
+from signalfree.launch.jsonsafe import json_safe
 from signalfree.launch.log_plot import DIRECTION_COLOURS, RunData, read_run, trip_costs_pence
 
 DEFAULT_RATE_HZ = 20.0
@@ -115,17 +116,6 @@ def _ns(t_s: float) -> int:
     return max(0, int(round(t_s * 1e9)))
 
 
-def _finite(value: Any) -> Any:
-    """JSON has no NaN or infinity: such a number becomes null."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    return value
-
-
 def summary_record(run: RunData, point: PricePoint) -> dict[str, Any]:
     """The ``/summary`` message: per CAV its times, energy and cost, and the run summary,
     all from the run's assessment (the verdict ``audit`` gives)."""
@@ -148,7 +138,7 @@ def summary_record(run: RunData, point: PricePoint) -> dict[str, Any]:
             "cost_pence": costs[trip.vid]["pence"],
             "cost_soc_corrected_pence": costs[trip.vid]["pence_soc_corrected"]})
     road = run.params.road
-    return _finite({
+    return json_safe({
         "source": run.path.name, "run_id": run.run_id, "software_version": __version__,
         "truncated": run.truncated, "note": run.note(), "L_m": road.control_zone_m,
         "S_m": road.merging_zone_m, "ds_m": road.ds_m, "price_period": point.period,
@@ -228,7 +218,7 @@ def write_view(run: RunData, out: str | os.PathLike[str], *, rate_hz: float = DE
             for msg in plans:
                 if not (math.isfinite(msg.t) and math.isfinite(msg.v)):
                     continue  # a non-finite sample has no place in time (the audit reports it)
-                add(_ns(msg.t), channel, _finite(scene.state_record(msg, road)))
+                add(_ns(msg.t), channel, json_safe(scene.state_record(msg, road)))
                 states += 1
         trips = [t for t in run.by_order() if _finite_samples(t).any()]
         tracks = {}

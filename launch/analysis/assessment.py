@@ -69,6 +69,7 @@ from signalfree.launch.analysis.cost import (
 from signalfree.launch.analysis.prices import PricePoint
 from signalfree.launch.analysis.safety import UNITS, Finding, Verdict, check
 from signalfree.launch.analysis.trips import Trip, trips_from_plans
+from signalfree.launch.jsonsafe import json_safe
 
 FALLBACK_STATUSES = (PlanStatus.FALLBACK_TAIL, PlanStatus.FALLBACK_BRAKE)
 ASSESSMENT_UNITS = {"unchecked": "", "relax_gap": "", "slack": "s", "fallback": "steps",
@@ -183,7 +184,7 @@ class Assessment:
                      "pence_fuel": c.pence_fuel, "pence_elec": c.pence_elec,
                      "pence_soc_correction": c.pence_soc_correction}
                  for v, c in self.costs.items()}
-        return _json_safe({
+        return json_safe({
             "ok": self.ok, "n_vehicles": len(self.trips), "completed": len(self.travel),
             "incomplete": list(self.incomplete), "missing": list(self.missing),
             "mean_travel_time_s": self.mean_travel_time_s,
@@ -192,16 +193,6 @@ class Assessment:
             "travel": [t.to_dict() for t in self.travel.values()],
             "price_period": None if self.price is None else self.price.period,
             "by_type": self.by_type(), "costs": costs, "verdict": self.verdict.to_dict()})
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
 
 
 def _plan_findings(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params,
