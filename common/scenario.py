@@ -50,6 +50,8 @@ SCHEMA_VERSION = 1  # of Scenario.to_dict
 FLEETS = ("mixed", "cv", "shev", "bev")
 ENTRY_RULES = ("delay", "strict")
 DEFAULT_ENTRY_MARGIN_S = 0.5  # [s] margin added to β(0) between a CAV and its lane leader
+# the most CAVs one scenario may hold: ~35 h of arrivals at 700 veh/h on each of 4 lanes
+MAX_VEHICLES = 100_000
 ENTRY_SEPARATION_S = 1e-3  # [s] Assumption 2: least difference between two admission times
 _TIME_EPS_S = 1e-9  # [s] float slack in the entry checks (the rule itself lands exactly)
 
@@ -369,6 +371,8 @@ def generate(n_vehicles: int = 20, rate_veh_h_lane: float = 700.0, seed: int = 1
     road = road or RoadParams()
     body = body or BodyParams()
     n = _integer("n_vehicles", n_vehicles, 1)
+    if n > MAX_VEHICLES:
+        raise ConfigError(f"n_vehicles must be at most {MAX_VEHICLES}, got {n}")
     rate = _number("rate_veh_h_lane", rate_veh_h_lane, minimum=0, strict_min=True)
     seed = _integer("seed", seed, 0)
     _choice("fleet", fleet, FLEETS)

@@ -44,7 +44,7 @@ from typing import Any, Mapping, Sequence
 
 from signalfree.common.errors import ConfigError, UnknownKeyError
 from signalfree.common.params import Params
-from signalfree.common.scenario import FLEETS, TRAFFIC_DEFAULTS, Scenario, generate, read_toml
+from signalfree.common.scenario import FLEETS, MAX_VEHICLES, TRAFFIC_DEFAULTS, Scenario, generate, read_toml
 
 DEFAULT = "default"
 CLI_SET = "cli --set"
@@ -231,8 +231,8 @@ def _parse_setting(text: str) -> dict[str, dict[str, Any]]:
 def _check_flag(flag: str, value: Any) -> Any:
     if flag != "--fleet" and isinstance(value, bool):
         raise ConfigError(f"{flag} must be a number, got {value!r}")
-    if flag == "--vehicles" and not (isinstance(value, int) and value >= 1):
-        raise ConfigError(f"--vehicles must be at least 1, got {value!r}")
+    if flag == "--vehicles" and not (isinstance(value, int) and 1 <= value <= MAX_VEHICLES):
+        raise ConfigError(f"--vehicles must be an integer in [1, {MAX_VEHICLES}], got {value!r}")
     if flag == "--rate" and not (isinstance(value, (int, float)) and math.isfinite(value)
                                  and value > 0):
         raise ConfigError(f"--rate must be a positive number, got {value!r}")

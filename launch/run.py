@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import logging
 import os
 import sys
@@ -91,12 +92,20 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     from signalfree.launch.configuration import from_args
 
     configuration = from_args(args)
-    if args.realtime is not None and not args.realtime > 0:
-        raise ConfigError("--realtime X needs X > 0")
+    if args.realtime is not None and not (math.isfinite(args.realtime) and args.realtime > 0):
+        raise ConfigError(f"--realtime X needs a finite X > 0, got {args.realtime}")
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise ConfigError(f"--timeout must be a positive number of seconds, got {args.timeout}")
+    if args.foxglove is not None and not 1 <= args.foxglove <= 65535:
+        raise ConfigError(f"--foxglove PORT must be in [1, 65535], got {args.foxglove}")
     run_id = new_run_id()
     out = args.out or Path(f"signalfree-{run_id}.mcap")
+    if out.is_dir():
+        raise ConfigError(f"--out {out} is a directory; give a file name")
     if out.exists() and not args.overwrite:
         raise ConfigError(f"{out} exists (use --overwrite or another --out)")
+    if not out.parent.is_dir():
+        raise ConfigError(f"--out {out}: no such folder {out.parent} (create it first)")
     from signalfree.launch.analysis.prices import price
 
     price(args.price)  # an unknown period is a ConfigError now, not after the run
@@ -456,11 +465,25 @@ def _start_foxglove(bus, keys, config: RunConfig):
     except ImportError as exc:  # pragma: no cover - optional piece
         log.warning("Foxglove live view not available: %s", exc)
         return None
+    from signalfree.common.errors import ConfigError, SignalfreeError
+
     stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(target=serve_live, args=(bus, keys), daemon=True,
-                              kwargs={"port": config.foxglove_port, "params": config.params,
-                                      "stop_event": stop, "ready": ready})
+    failed: list[SignalfreeError] = []
+
+    def serve() -> None:
+        try:
+            serve_live(bus, keys, port=config.foxglove_port, params=config.params,
+                       stop_event=stop, ready=ready)
+        except SignalfreeError as exc:  # the port is taken: said once, before any agent starts
+            failed.append(exc)
+            ready.set()
+
+    thread = threading.Thread(target=serve, name="foxglove-live", daemon=True)
     thread.start()
-    if ready.wait(10.0):
-        print(f"foxglove: ws://127.0.0.1:{config.foxglove_port}", file=sys.stderr)
+    if not ready.wait(30.0):
+        stop.set()
+        raise SignalfreeError("the Foxglove live view did not start within 30 s")
+    if failed:
+        raise ConfigError(f"--foxglove {config.foxglove_port}: {failed[0]}")
+    print(f"foxglove: ws://127.0.0.1:{config.foxglove_port}", file=sys.stderr)
     return stop, thread

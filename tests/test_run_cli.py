@@ -24,11 +24,32 @@ def test_print_config_shows_loopback_zenoh_without_multicast(capsys):
     (["run", "--rate", "-5"], "--rate"),
     (["run", "--realtime", "0"], "--realtime"),
     (["run", "--price", "1999-01"], "1999-01"),
+    (["run", "--timeout", "-1"], "--timeout"),
+    (["run", "--foxglove", "99999"], "--foxglove"),
+    (["run", "--vehicles", "1000000"], "--vehicles"),
+    (["run", "--params", "."], "."),
+    (["run", "--out", "no/such/folder/x.mcap"], "no such folder"),
+    (["run", "--out", "."], "directory"),
 ])
 def test_bad_arguments_exit_2_with_a_clear_line(capsys, argv, needle):
     assert main(argv + ["--print-config"]) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_a_taken_foxglove_port_exits_2_before_any_agent_starts(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        code = main(["run", "--foxglove", str(port), "--out", str(tmp_path / "x.mcap"),
+                     "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and f"--foxglove {port}" in err and "Traceback" not in err
+    assert not (tmp_path / "x.mcap").exists()  # nothing ran, not even the recorder
 
 
 def test_unknown_key_in_params_or_scenario_exits_2(tmp_path, capsys):
