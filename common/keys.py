@@ -8,6 +8,7 @@ Use::
     keys = RunKeys("r1a2b3")
     keys.plan("v03")        # 'sf/r1a2b3/cav/v03/plan'
     keys.all_plans()        # 'sf/r1a2b3/cav/*/plan'
+    keys.agent_event("v03") # 'sf/r1a2b3/cav/v03/event' (the coordinator's: keys.event())
     keys.everything()       # 'sf/r1a2b3/**'  (what the recorder subscribes to)
     parse_key('sf/r1a2b3/cav/v03/plan')   # ParsedKey(run_id='r1a2b3', vid='v03', kind='plan')
 
@@ -67,7 +68,13 @@ class RunKeys:
         """Predecessor plans relayed by the coordinator to ``vid``."""
         return f"{self.prefix}/cav/{vid}/relay"
 
+    def agent_event(self, vid: str) -> str:
+        """Events an agent publishes about itself (one key per CAV, so the router's access
+        control can let each agent publish its own and nobody else's)."""
+        return f"{self.prefix}/cav/{vid}/event"
+
     def event(self) -> str:
+        """The coordinator's events."""
         return f"{self.prefix}/coord/event"
 
     def coordinator_alive(self) -> str:
@@ -86,6 +93,9 @@ class RunKeys:
     def all_relays(self) -> str:
         return f"{self.prefix}/cav/*/relay"
 
+    def all_agent_events(self) -> str:
+        return f"{self.prefix}/cav/*/event"
+
     def all_alive(self) -> str:
         return f"{self.prefix}/cav/*/alive"
 
@@ -102,8 +112,9 @@ class RunKeys:
 class ParsedKey:
     """What a key expression of a run says: the run, the vehicle (if any), the kind of topic.
 
-    ``kind`` is one of :data:`CAV_KINDS` for ``sf/<run>/cav/<vid>/<kind>``, ``"event"`` or
-    ``"coordinator_alive"`` for ``sf/<run>/coord/...``, ``"recorder_alive"``, or ``None`` for
+    ``kind`` is one of :data:`CAV_KINDS` for ``sf/<run>/cav/<vid>/<kind>`` (``"event"``
+    there: an agent's own events), ``"event"`` or ``"coordinator_alive"`` for
+    ``sf/<run>/coord/...``, ``"recorder_alive"``, or ``None`` for
     a key of the run that is none of these.
     """
 
@@ -112,7 +123,7 @@ class ParsedKey:
     kind: str | None
 
 
-CAV_KINDS = ("announce", "plan", "alive", "assign", "relay")
+CAV_KINDS = ("announce", "plan", "alive", "assign", "relay", "event")
 _NODE_KINDS = {("coord", "event"): "event", ("coord", "alive"): "coordinator_alive",
                ("recorder", "alive"): "recorder_alive"}
 

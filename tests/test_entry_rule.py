@@ -141,7 +141,7 @@ KEYS = RunKeys("entry")
 
 def agent_with_leader(bus, *, realtime=False, margin_s=0.5):
     events = []
-    bus.subscribe(KEYS.event(), lambda k, b: events.append(EventMessage.decode(b)))
+    bus.subscribe(KEYS.agent_event("v02"), lambda k, b: events.append(EventMessage.decode(b)))
     spec = AgentSpec("v02", "cv", "N", 0.5, 15.0, margin_s)
     core = AgentCore(bus, KEYS, spec, P, realtime=realtime, pid=7)
     core.start()

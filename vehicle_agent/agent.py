@@ -132,7 +132,7 @@ class AgentCore:
         """Count, warn, and publish a ``dropped`` event, so the run's log and summary show it."""
         self.stats.dropped[reason] += 1
         log.warning("%s: dropped a message (%s): %s", self.spec.vid, reason, detail)
-        self.bus.publish(self.keys.event(), EventMessage(
+        self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
             EventName.DROPPED, self.spec.vid, self.ctl.state.t_s, self.spec.vid,
             {"reason": reason, "detail": detail[:200]}).encode())
 
@@ -181,7 +181,7 @@ class AgentCore:
                 track.mark_vanished()
                 log.warning("%s: predecessor %s vanished; treating it as stopped at its "
                             "last position for %.1f s", self.spec.vid, msg.vid, self.hold_s)
-                self.bus.publish(self.keys.event(), EventMessage(
+                self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
                     EventName.PREDECESSOR_VANISHED, self.spec.vid, self.ctl.state.t_s,
                     self.spec.vid, {"predecessor": msg.vid, "hold_s": self.hold_s}).encode())
         else:
@@ -204,7 +204,7 @@ class AgentCore:
             t_entry = self.spec.admit_s
             log.warning("%s: entry not checked against %s (its plans are not known yet)",
                         self.spec.vid, a.leader)
-            self.bus.publish(self.keys.event(), EventMessage(
+            self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
                 EventName.ENTRY_UNCHECKED, self.spec.vid, t_entry, self.spec.vid,
                 {"leader": a.leader}).encode())
         self.entered = True
@@ -213,7 +213,7 @@ class AgentCore:
             self.ctl.hold_entry(t_entry)
             log.info("%s: entry held %.3f s behind %s", self.spec.vid, self.hold_s_applied,
                      a.leader)
-            self.bus.publish(self.keys.event(), EventMessage(
+            self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
                 EventName.ENTRY_DELAYED, self.spec.vid, t_entry, self.spec.vid,
                 {"scheduled_s": self.spec.admit_s, "hold_s": self.hold_s_applied,
                  "leader": a.leader}).encode())
