@@ -5,7 +5,8 @@ Every error this project raises on purpose derives from :class:`SignalfreeError`
 
     SignalfreeError
     ├── ConfigError (ValueError)        bad parameters, unknown keys, bad scenario or CLI input
-    │   └── UnknownKeyError             a configuration key the target does not define
+    │   ├── UnknownKeyError             a configuration key the target does not define
+    │   └── CredentialsError            a node's credentials or certificates missing or mismatched
     ├── MessageError (ValueError)       a bus message that does not decode or has the wrong schema
     └── LogError                        an MCAP log that cannot be used
         ├── NotALogError (ValueError)   not an MCAP file at all
@@ -40,6 +41,16 @@ class UnknownKeyError(ConfigError):
             f"unknown key(s) {', '.join(map(repr, self.unknown))} in {where}; "
             f"known keys: {', '.join(self.known)}"
         )
+
+
+class CredentialsError(ConfigError):
+    """A node's credentials or TLS files are missing, unreadable or do not match: built as
+    ``<node>: <file>: <what is wrong>`` so the one line says who and which file."""
+
+    def __init__(self, node: str, path: object, what: str) -> None:
+        self.node = node
+        self.path = str(path)
+        super().__init__(f"{node}: {path}: {what}")
 
 
 class MessageError(SignalfreeError, ValueError):

@@ -227,26 +227,37 @@ class RouterSession:
 
 
 def open_router(port: int | None = None, *, listen: str | None = None,
-                allow_any_interface: bool = False) -> RouterSession:
+                allow_any_interface: bool = False, security=None) -> RouterSession:
     """Open a router on ``tcp/127.0.0.1:<port>``; on a free port (retried on collision) when
     ``port`` is None. ``listen`` (with ``allow_any_interface``) is for docker-compose only:
-    see ``zenoh_config``. The router listens once this returns.
+    see ``zenoh_config``. ``security``: a run's ``zenoh_security.Materials`` (credentials,
+    access control, and with TLS a ``tls/127.0.0.1`` endpoint). The router listens once this
+    returns.
 
-    Raises ConfigError if the endpoint cannot be bound.
+    Raises ConfigError if the endpoint cannot be bound (CredentialsError if the materials are
+    missing or do not match).
     """
+    scheme = "tcp" if security is None else security.router.scheme
+
+    def config_at(candidate: int) -> zenoh.Config:
+        return router_config(candidate, security=security)
+
     if listen is not None:
         if port is not None:
             raise ConfigError("give at most one of port and listen")
-        config = router_config(listen=listen, allow_any_interface=allow_any_interface)
+        config = router_config(listen=listen, allow_any_interface=allow_any_interface,
+                               security=security)
         return RouterSession(_open(config, listen), listen)
     if port is not None:
-        return RouterSession(_open(router_config(port), endpoint_for(port)), endpoint_for(port))
+        endpoint = endpoint_for(port, scheme=scheme)
+        return RouterSession(_open(config_at(port), endpoint), endpoint)
     last: ConfigError | None = None
     for _ in range(ROUTER_PORT_ATTEMPTS):
         candidate = free_port()
+        endpoint = endpoint_for(candidate, scheme=scheme)
+        config = config_at(candidate)  # bad materials: raised here, not retried
         try:
-            return RouterSession(_open(router_config(candidate), endpoint_for(candidate)),
-                                 endpoint_for(candidate))
+            return RouterSession(_open(config, endpoint), endpoint)
         except ConfigError as exc:  # taken between free_port() and the bind: try another
             last = exc
     raise ConfigError(f"no free port for the router after {ROUTER_PORT_ATTEMPTS} tries: {last}")

@@ -15,6 +15,8 @@ Use::
     client = client_config(endpoint_for(port))      # mode client, connect to it, listen nowhere
     print(config_text(client_config_dict(endpoint_for(port))))
     listener, connector = peer_pair_configs()       # two peers for in-process tests
+    router_config(port, security=materials)         # a secure run (common/zenoh_security.py)
+    client_config(endpoint, security=materials.node("v01"))
 
 Endpoints are validated: anything other than ``tcp/127.0.0.1:<port>`` raises
 :class:`~signalfree.common.errors.ConfigError`. Two flags exist for docker-compose only, where
@@ -34,12 +36,19 @@ from typing import Any
 import zenoh
 
 from signalfree.common.errors import ConfigError
+from signalfree.common.zenoh_security import (
+    Materials,
+    NodeSecurity,
+    client_part,
+    merge,
+    router_part,
+)
 
 LOOPBACK = "127.0.0.1"
 ANY_INTERFACE = "0.0.0.0"  # docker-compose only, see the module docstring
 CLIENT_MODES = ("client", "peer")
 
-_ENDPOINT = re.compile(r"^tcp/(?P<host>[^:/?#\[\]]+):(?P<port>[0-9]{1,5})$")
+_ENDPOINT = re.compile(r"^(?P<scheme>tcp|tls)/(?P<host>[^:/?#\[\]]+):(?P<port>[0-9]{1,5})$")
 _HOSTNAME = re.compile(r"^[A-Za-z](?:[A-Za-z0-9\-]{0,62})(?:\.[A-Za-z0-9\-]{1,63})*$")
 
 # Scouting off in both forms: no multicast hellos, no gossip about other peers' locators.
@@ -69,14 +78,17 @@ def _check_port(port: object) -> int:
     return port
 
 
-def endpoint_for(port: int, host: str = LOOPBACK) -> str:
-    """``tcp/127.0.0.1:<port>``."""
-    return f"tcp/{host}:{_check_port(port)}"
+def endpoint_for(port: int, host: str = LOOPBACK, scheme: str = "tcp") -> str:
+    """``tcp/127.0.0.1:<port>`` (``scheme="tls"``: ``tls/127.0.0.1:<port>``)."""
+    if scheme not in ("tcp", "tls"):
+        raise ConfigError(f"scheme must be tcp or tls, got {scheme!r}")
+    return f"{scheme}/{host}:{_check_port(port)}"
 
 
 def check_endpoint(endpoint: str, *, allow_hostname: bool = False,
                    allow_any_interface: bool = False) -> str:
-    """Return ``endpoint`` if it is ``tcp/127.0.0.1:<port>``, else raise ConfigError.
+    """Return ``endpoint`` if it is ``tcp/127.0.0.1:<port>`` (or ``tls/...``: a secure
+    run), else raise ConfigError.
 
     ``allow_hostname`` (docker-compose only) also accepts ``tcp/<service-name>:<port>``;
     ``allow_any_interface`` (docker-compose router only) also accepts ``tcp/0.0.0.0:<port>``.
@@ -107,35 +119,49 @@ def port_of(endpoint: str) -> int:
 
 
 def router_config_dict(port: int | None = None, *, listen: str | None = None,
-                       allow_any_interface: bool = False) -> dict[str, Any]:
+                       allow_any_interface: bool = False,
+                       security: Materials | None = None) -> dict[str, Any]:
     """Mode router, listening on ``tcp/127.0.0.1:<port>`` (or on ``listen``), connecting nowhere.
 
     Give exactly one of ``port`` and ``listen``; ``listen`` must pass :func:`check_endpoint`
     (``tcp/0.0.0.0:<port>`` only with ``allow_any_interface``, for docker-compose).
+    ``security``: a run's materials (``zenoh_security``): usrpwd, access control, and with
+    TLS a ``tls/`` endpoint (``port`` then gives ``tls/127.0.0.1:<port>``).
     """
     if (port is None) == (listen is None):
         raise ConfigError("give exactly one of port and listen")
-    endpoint = endpoint_for(port) if listen is None else check_endpoint(
+    scheme = security.router.scheme if security is not None else "tcp"
+    endpoint = endpoint_for(port, scheme=scheme) if listen is None else check_endpoint(
         listen, allow_any_interface=allow_any_interface)
-    return {
+    config = {
         "mode": "router",
         "listen": {"endpoints": [endpoint]},
         "connect": {"endpoints": []},
         "scouting": copy.deepcopy(_SCOUTING),
     }
+    return config if security is None else merge(config, router_part(security))
 
 
 def client_config_dict(endpoint: str, *, mode: str = "client",
-                       allow_hostname: bool = False) -> dict[str, Any]:
-    """Mode ``client`` (default) or ``peer``, connecting to ``endpoint``, listening nowhere."""
+                       allow_hostname: bool = False,
+                       security: NodeSecurity | None = None) -> dict[str, Any]:
+    """Mode ``client`` (default) or ``peer``, connecting to ``endpoint``, listening nowhere.
+    ``security``: the node's credentials (``zenoh_security``); the endpoint's protocol must
+    then match them (``tls/`` with TLS)."""
     if mode not in CLIENT_MODES:
         raise ConfigError(f"mode must be one of {CLIENT_MODES}, got {mode!r}")
-    return {
+    endpoint = check_endpoint(endpoint, allow_hostname=allow_hostname)
+    if security is not None and not endpoint.startswith(security.scheme + "/"):
+        raise ConfigError(f"{security.name}: endpoint {endpoint} does not match its "
+                          f"credentials (TLS {'on' if security.tls else 'off'}: use "
+                          f"{security.scheme}/...)")
+    config = {
         "mode": mode,
-        "connect": {"endpoints": [check_endpoint(endpoint, allow_hostname=allow_hostname)]},
+        "connect": {"endpoints": [endpoint]},
         "listen": {"endpoints": []},
         "scouting": copy.deepcopy(_SCOUTING),
     }
+    return config if security is None else merge(config, client_part(security))
 
 
 def peer_listener_dict(port: int) -> dict[str, Any]:
@@ -162,16 +188,19 @@ def to_zenoh(config: dict[str, Any]) -> zenoh.Config:
 
 
 def router_config(port: int | None = None, *, listen: str | None = None,
-                  allow_any_interface: bool = False) -> zenoh.Config:
+                  allow_any_interface: bool = False,
+                  security: Materials | None = None) -> zenoh.Config:
     """See :func:`router_config_dict`."""
     return to_zenoh(router_config_dict(port, listen=listen,
-                                       allow_any_interface=allow_any_interface))
+                                       allow_any_interface=allow_any_interface,
+                                       security=security))
 
 
-def client_config(endpoint: str, *, mode: str = "client",
-                  allow_hostname: bool = False) -> zenoh.Config:
+def client_config(endpoint: str, *, mode: str = "client", allow_hostname: bool = False,
+                  security: NodeSecurity | None = None) -> zenoh.Config:
     """See :func:`client_config_dict`."""
-    return to_zenoh(client_config_dict(endpoint, mode=mode, allow_hostname=allow_hostname))
+    return to_zenoh(client_config_dict(endpoint, mode=mode, allow_hostname=allow_hostname,
+                                       security=security))
 
 
 def peer_pair_configs(port: int | None = None) -> tuple[zenoh.Config, zenoh.Config]:
