@@ -47,6 +47,7 @@ from signalfree.common.messages import (
     decode_message,
 )
 from signalfree.common.vocabulary import DropReason, EventName
+from signalfree.common.zenoh_security import NodeSecurity
 from signalfree.coordinator.exchange import SOURCE, ExchangeBook
 
 log = logging.getLogger(__name__)
@@ -435,6 +436,7 @@ class CoordinatorConfig:
     roster_tol_s: float = 1e-6  # [s] allowed |announced t - roster t|
     emit_drop_events: bool = True
     allow_hostname: bool = False  # docker-compose only: tcp/<service>:<port>
+    security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
 
     def __post_init__(self) -> None:
         if not isinstance(self.endpoint, str) or not self.endpoint:
@@ -464,12 +466,14 @@ class CoordinatorConfig:
         return cls(**data)
 
 
-def _open_bus(endpoint: str, allow_hostname: bool = False) -> Bus:
+def _open_bus(endpoint: str, allow_hostname: bool = False,
+              security: NodeSecurity | None = None) -> Bus:
     # Imported here: the Zenoh bus is not needed (nor imported) by anything else in this module.
     from signalfree.common.zenoh_bus import ZenohBus
     from signalfree.common.zenoh_config import client_config
 
-    return ZenohBus.open(client_config(endpoint, allow_hostname=allow_hostname))
+    return ZenohBus.open(client_config(endpoint, allow_hostname=allow_hostname,
+                                       security=security))
 
 
 def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> int:
@@ -480,7 +484,7 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
     logging.getLogger("signalfree").setLevel(level)
     stop = stop if stop is not None else threading.Event()
     with SignalStop(on_signal=None) as signals:
-        bus = _open_bus(config.endpoint, config.allow_hostname)
+        bus = _open_bus(config.endpoint, config.allow_hostname, config.security)
         try:
             with Coordinator(bus, config.run_id, config.roster,
                              vanish_grace_s=config.vanish_grace_s,

@@ -70,6 +70,8 @@ COMMANDS: dict[str, CommandSpec] = {
     "coordinator": CommandSpec("cmd_coordinator", "the coordinator process (relays plans)"),
     "recorder": CommandSpec("cmd_recorder", "the recorder process (every message to MCAP)"),
     "agent": CommandSpec("cmd_agent", "one CAV's agent process (local MPC)"),
+    "credentials": CommandSpec("cmd_credentials", "a secure run's passwords and certificates "
+                                                  "for nodes started by hand"),
     "info": CommandSpec("log_info", "summary of an MCAP log: run, topics, counts, truncation"),
     "replay": CommandSpec("log_replay", "replay a log's messages in order"),
     "audit": CommandSpec("log_audit", "safety verdict and checks on a recorded run"),

@@ -9,7 +9,12 @@ from __future__ import annotations
 
 import argparse
 
-from signalfree.launch.node_scenario import add_scenario_arguments, load_configuration, print_config
+from signalfree.launch.node_scenario import (
+    add_scenario_arguments,
+    load_configuration,
+    node_security,
+    print_config,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,7 +39,8 @@ def agent_config(args: argparse.Namespace, configuration):
     spec = AgentSpec.of(configuration.scenario, v.vid)
     epoch = args.wall_epoch if args.wall_epoch is not None else time.time()
     return AgentConfig(args.endpoint, args.run_id, spec, configuration.params.to_dict(),
-                       args.realtime, epoch, allow_hostname=args.docker)
+                       args.realtime, epoch, allow_hostname=args.docker,
+                       security=node_security(args, spec.vid))
 
 
 def command(args: argparse.Namespace) -> int:

@@ -9,7 +9,13 @@ from __future__ import annotations
 
 import argparse
 
-from signalfree.launch.node_scenario import add_scenario_arguments, load_configuration, print_config
+from signalfree.common.zenoh_security import COORDINATOR
+from signalfree.launch.node_scenario import (
+    add_scenario_arguments,
+    load_configuration,
+    node_security,
+    print_config,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,7 +29,8 @@ def coordinator_config(args: argparse.Namespace, configuration):
 
     roster = None if args.realtime else tuple(configuration.scenario.roster())
     return CoordinatorConfig(endpoint=args.endpoint, run_id=args.run_id, roster=roster,
-                             allow_hostname=args.docker)
+                             allow_hostname=args.docker,
+                             security=node_security(args, COORDINATOR))
 
 
 def command(args: argparse.Namespace) -> int:

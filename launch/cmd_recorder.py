@@ -10,26 +10,37 @@ from __future__ import annotations
 
 import argparse
 
-from signalfree.launch.node_scenario import add_config_arguments, load_configuration, print_config
+from signalfree.launch.node_scenario import (
+    add_config_arguments,
+    add_credentials_argument,
+    load_configuration,
+    node_security,
+    print_config,
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from signalfree.launch.recorder import build_parser
 
     build_parser(p, metadata_json=False)
+    add_credentials_argument(p)
     add_config_arguments(p)
 
 
 def recorder_config(args: argparse.Namespace, configuration):
     """The :class:`~signalfree.launch.recorder.RecorderConfig`, metadata from
     ``configuration``."""
+    from dataclasses import replace
+
+    from signalfree.common.zenoh_security import RECORDER
     from signalfree.launch.analysis.run_metadata import params_record, scenario_record
     from signalfree.launch.recorder import config_from_args
 
-    return config_from_args(
+    config = config_from_args(
         args, scenario=scenario_record(configuration.scenario, configuration.params),
         params=params_record(configuration.params, mode=args.mode,
                              extra={"run_id": args.run_id}))
+    return replace(config, security=node_security(args, RECORDER))
 
 
 def command(args: argparse.Namespace) -> int:

@@ -13,6 +13,7 @@ Use::
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,9 +23,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "in the ready line)")
     where.add_argument("--listen", default=None, metavar="ENDPOINT",
                        help="docker-compose only: tcp/0.0.0.0:<port> inside the container")
+    parser.add_argument("--credentials", type=Path, default=None, metavar="DIR",
+                        help="a secure run's materials (`signalfree credentials`): passwords, "
+                             "access control and (if made with TLS) a tls/ endpoint")
 
 
 def command(args: argparse.Namespace) -> int:
     from signalfree.launch.router import main
 
-    return main(args.port, listen=args.listen)
+    return main(args.port, listen=args.listen, credentials=args.credentials)

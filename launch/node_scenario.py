@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,7 +32,31 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-id", required=True)
     p.add_argument("--docker", action="store_true",
                    help="docker-compose only: allow a service hostname in --endpoint")
+    add_credentials_argument(p)
     add_config_arguments(p)
+
+
+def add_credentials_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--credentials", type=Path, default=None, metavar="DIR",
+                   help="a secure run's materials (`signalfree credentials --out DIR`): this "
+                        "node's password and certificate; the endpoint is then tls/...")
+
+
+def node_security(args: argparse.Namespace, name: str):
+    """The ``NodeSecurity`` of node ``name`` from ``--credentials`` (None without it), its
+    files checked: CredentialsError naming the node and the file, before anything starts."""
+    if getattr(args, "credentials", None) is None:
+        return None
+    from signalfree.common.errors import CredentialsError
+    from signalfree.common.zenoh_security import MANIFEST, check_node, load_materials
+
+    materials = load_materials(args.credentials, node=name)
+    if getattr(args, "run_id", materials.run_id) != materials.run_id:
+        raise CredentialsError(name, args.credentials / MANIFEST,
+                               f"made for run {materials.run_id}, not {args.run_id}")
+    sec = materials.node(name)
+    check_node(sec)
+    return sec
 
 
 def load_configuration(args: argparse.Namespace):

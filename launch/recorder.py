@@ -58,6 +58,7 @@ from signalfree.common.signals import SignalStop
 from signalfree.common.vocabulary import EventName
 from signalfree.common.zenoh_bus import ZenohBus
 from signalfree.common.zenoh_config import check_endpoint, client_config
+from signalfree.common.zenoh_security import NodeSecurity
 from signalfree.coordinator.exchange import SOURCE as COORDINATOR
 from signalfree.launch.recording import META_PARAMS, META_SCENARIO, LogWriter
 
@@ -276,6 +277,7 @@ class RecorderConfig:
     flush_interval_s: float = 1.0
     overwrite: bool = False  # an existing ``out`` is a LogError unless this is set
     allow_hostname: bool = False
+    security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
 
     def __post_init__(self) -> None:
         check_endpoint(self.endpoint, allow_hostname=self.allow_hostname)
@@ -300,7 +302,8 @@ def main(config: RecorderConfig) -> int:
     """Record one run. 0: stopped by a signal or every expected exit recorded; 1: timed out
     waiting for the expected exits (the log is still closed cleanly)."""
     keys = RunKeys(config.run_id)
-    bus_config = client_config(config.endpoint, allow_hostname=config.allow_hostname)
+    bus_config = client_config(config.endpoint, allow_hostname=config.allow_hostname,
+                               security=config.security)
     # The bus first: no router, no log file. Leaving the blocks closes the log before the bus.
     with ZenohBus.open(bus_config) as bus, \
             LogWriter(config.out, flush_interval_s=config.flush_interval_s,

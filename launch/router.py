@@ -22,18 +22,26 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from signalfree.common.errors import ConfigError, SignalfreeError
 from signalfree.common.signals import SignalStop
 from signalfree.common.zenoh_bus import open_router
+from signalfree.common.zenoh_security import ROUTER, check_router, load_materials
 
 READY = "router ready"
 
 
-def main(port: int | None, *, listen: str | None = None) -> int:
-    """Run the router until SIGTERM/SIGINT (call from the main thread). Returns 0."""
+def main(port: int | None, *, listen: str | None = None, credentials: Path | None = None) -> int:
+    """Run the router until SIGTERM/SIGINT (call from the main thread). Returns 0.
+    ``credentials``: a secure run's materials folder (``common/zenoh_security.py``)."""
+    materials = None
+    if credentials is not None:
+        materials = load_materials(credentials, node=ROUTER)
+        check_router(materials)  # one line naming the file, before listening
     with SignalStop() as stop:
-        with open_router(port, listen=listen, allow_any_interface=listen is not None) as router:
+        with open_router(port, listen=listen, allow_any_interface=listen is not None,
+                         security=materials) as router:
             print(f"{READY} {router.endpoint}", flush=True)
             stop.wait()
     return 0
@@ -48,6 +56,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                        help="listen on tcp/127.0.0.1:<port> (default: a free port)")
     where.add_argument("--listen", default=None, metavar="ENDPOINT",
                        help="docker-compose only: tcp/0.0.0.0:<port> inside the container")
+    p.add_argument("--credentials", type=Path, default=None, metavar="DIR",
+                   help="a secure run's materials folder")
     return p
 
 
@@ -55,7 +65,7 @@ def cli(argv: list[str] | None = None) -> int:
     """``python -m signalfree.launch.router ...`` (tests, debugging)."""
     args = build_parser().parse_args(argv)
     try:
-        return main(args.port, listen=args.listen)
+        return main(args.port, listen=args.listen, credentials=args.credentials)
     except SignalfreeError as exc:
         print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, ConfigError) else 3

@@ -41,6 +41,8 @@ log = logging.getLogger(__name__)
 
 RECORDER_END_TIMEOUT_S = 60.0  # [s wall] safety net for the recorder's own stop
 
+SECURE_DEFAULT = False  # docs/security.md: the measured cost of --secure
+
 BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
             "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
 
@@ -62,6 +64,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="serve the run live to Foxglove on ws://127.0.0.1:PORT")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after [s wall]")
     p.add_argument("--no-progress", action="store_true")
+    secure = p.add_mutually_exclusive_group()
+    secure.add_argument("--secure", dest="secure", action="store_true", default=SECURE_DEFAULT,
+                        help="per-run credentials, the router's access control and mutual TLS"
+                             + (" (default)" if SECURE_DEFAULT else ""))
+    secure.add_argument("--no-secure", dest="secure", action="store_false",
+                        help="plain TCP on 127.0.0.1, anyone on the host may join"
+                             + ("" if SECURE_DEFAULT else " (default)"))
+    p.add_argument("--credentials", type=Path, metavar="DIR",
+                   help="use the materials in DIR (`signalfree credentials --out DIR`) instead "
+                        "of new ones; implies --secure, and the run takes DIR's run id")
 
 
 @dataclass(frozen=True)
@@ -84,6 +96,8 @@ class RunConfig:
     recorder_flush_interval_s: float = 1.0  # [s wall] RecorderConfig.flush_interval_s
     measure_relay: bool = False  # benchmarks: receipt time of every plan and of its relays
     sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
+    secure: bool = SECURE_DEFAULT  # credentials, access control and TLS (common/zenoh_security)
+    credentials: Path | None = None  # a materials folder to use; None: new ones per run
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:
@@ -99,6 +113,11 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     if args.foxglove is not None and not 1 <= args.foxglove <= 65535:
         raise ConfigError(f"--foxglove PORT must be in [1, 65535], got {args.foxglove}")
     run_id = new_run_id()
+    credentials = getattr(args, "credentials", None)
+    secure = bool(getattr(args, "secure", SECURE_DEFAULT)) or credentials is not None
+    if credentials is not None:
+        materials = _check_materials(credentials, configuration.scenario)
+        run_id = materials.run_id
     out = args.out or Path(f"signalfree-{run_id}.mcap")
     if out.is_dir():
         raise ConfigError(f"--out {out} is a directory; give a file name")
@@ -111,7 +130,42 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     price(args.price)  # an unknown period is a ConfigError now, not after the run
     return RunConfig(configuration.scenario, configuration.params, out, run_id, args.realtime,
                      args.price, args.timeout, not args.no_progress and not args.json,
-                     args.foxglove, args.overwrite, sources=dict(configuration.sources))
+                     args.foxglove, args.overwrite, sources=dict(configuration.sources),
+                     secure=secure, credentials=credentials)
+
+
+def _check_materials(folder: Path, scenario):
+    """The materials in ``folder``, every node's files checked (CredentialsError naming the
+    node and the file), and a node for every vehicle of ``scenario``."""
+    from signalfree.common.errors import CredentialsError
+    from signalfree.common.zenoh_security import (
+        MANIFEST,
+        check_node,
+        check_router,
+        load_materials,
+    )
+
+    materials = load_materials(folder)
+    for v in scenario.vehicles:
+        if v.vid not in materials.nodes:
+            raise CredentialsError(v.vid, folder / MANIFEST, "no credentials for this vehicle")
+    check_router(materials)
+    for name in materials.nodes:
+        check_node(materials.node(name))
+    return materials
+
+
+def _run_materials(config: RunConfig, folder: Path):
+    """The one place a run's security materials come from: None for a plain run, the given
+    folder (checked), or new ones in ``folder`` for this run's id and vehicles."""
+    if not config.secure:
+        return None
+    if config.credentials is not None:
+        return _check_materials(config.credentials, config.scenario)
+    from signalfree.common.zenoh_security import create_materials
+
+    return create_materials(folder, config.run_id, [v.vid for v in config.scenario.vehicles],
+                            tls=True)
 
 
 def print_config(config: RunConfig) -> None:
@@ -124,6 +178,7 @@ def print_config(config: RunConfig) -> None:
         "scenario": config.scenario.to_dict(),
         "params": config.params.to_dict(),
         "sources": config.sources,
+        "secure": config.secure,
         "zenoh": {"router": json.loads(config_text(router_config_dict(7447))),
                   "client": json.loads(config_text(client_config_dict("tcp/127.0.0.1:7447")))},
     }, indent=2))
@@ -260,6 +315,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
     from signalfree.launch.analysis.run_metadata import params_record, scenario_record
     from signalfree.common.zenoh_bus import ZenohBus, open_router
     from signalfree.common.zenoh_config import client_config
+    from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER
     from signalfree.coordinator.node import CoordinatorConfig
     from signalfree.launch.recorder import RecorderConfig
     from signalfree.vehicle_agent.agent import AgentConfig, AgentSpec
@@ -273,7 +329,19 @@ def main(config: RunConfig) -> tuple[dict, int]:
     watch = _Watch()
     progress = None
     code = 0
-    with open_router() as router, ZenohBus.open(client_config(router.endpoint)) as bus:
+    import tempfile
+
+    # a secure run's credentials and certificates: made here, for every node, before any starts
+    materials_dir = tempfile.TemporaryDirectory(prefix="signalfree-credentials-")
+    materials = _run_materials(config, Path(materials_dir.name))
+
+    def security(name: str):
+        """The node's credentials in a secure run, else None."""
+        return None if materials is None else materials.node(name)
+
+    stats["secure"] = materials is not None
+    with materials_dir, open_router(security=materials) as router, \
+            ZenohBus.open(client_config(router.endpoint, security=security(LAUNCHER))) as bus:
         bus.watch_liveliness(keys.everything(), watch.token, watch.gone)
         bus.subscribe(keys.all_plans(), watch.plan)
         if config.measure_relay:
@@ -287,7 +355,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 scenario=scenario_record(sc, params),
                 params=params_record(params, mode=mode, extra={"run_id": config.run_id}),
                 expected_exits=n, timeout_s=config.timeout_s, overwrite=config.overwrite,
-                flush_interval_s=config.recorder_flush_interval_s)
+                flush_interval_s=config.recorder_flush_interval_s, security=security(RECORDER))
             procs["recorder"] = ctx.Process(target=_recorder_target, args=(rec_cfg,),
                                             name="recorder")
             procs["recorder"].start()
@@ -310,7 +378,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 spec = AgentSpec.of(sc, v.vid)
                 cfg = AgentConfig(router.endpoint, config.run_id, spec, params_dict,
                                   config.realtime, epoch,
-                                  crash_at_k=config.kill_after.get(v.vid))
+                                  crash_at_k=config.kill_after.get(v.vid),
+                                  security=security(v.vid))
                 p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{v.vid}")
                 t0 = time.perf_counter()
                 p.start()
@@ -323,7 +392,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
             # agents announce themselves once the coordinator's token is there
             roster = None if config.realtime else tuple(sc.roster())
             coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
-                                          roster=roster, log_level="WARNING")
+                                          roster=roster, log_level="WARNING",
+                                          security=security(COORDINATOR))
             procs["coordinator"] = ctx.Process(target=_coordinator_target, args=(coord_cfg,),
                                                name="coordinator")
             procs["coordinator"].start()
@@ -371,7 +441,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
     summary = summarise_log(config.out, price(config.price_period))
     summary["run"] = {"run_id": config.run_id, "mode": mode, "log": str(config.out),
                       "wall_s": stats["wall_s"], "agent_exitcodes": stats.get("agent_exitcodes"),
-                      "agent_ready_s_max": max(stats.get("agent_ready_s") or [0.0])}
+                      "agent_ready_s_max": max(stats.get("agent_ready_s") or [0.0]),
+                      "secure": stats["secure"]}
     summary["_stats"] = stats
     if code == 0:
         if not summary["safety"]["ok"]:

@@ -49,6 +49,7 @@ from signalfree.common.messages import (
 from signalfree.common.params import Params
 from signalfree.common.scenario import DEFAULT_ENTRY_MARGIN_S, Scenario
 from signalfree.common.vocabulary import DropReason, EventName
+from signalfree.common.zenoh_security import NodeSecurity
 from signalfree.vehicle_agent.controller import VehicleController
 from signalfree.vehicle_agent.mpc import LocalMpc
 from signalfree.vehicle_agent.neighbours import PredecessorTrack, build_bounds, entry_hold
@@ -280,6 +281,7 @@ class AgentConfig:
     # to the bus, as a crash would; None: never. Whether that last plan leaves the process
     # before the kill is up to Zenoh's transmit queue.
     crash_at_k: int | None = None
+    security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
 
     def __post_init__(self) -> None:
         k = self.crash_at_k
@@ -299,8 +301,8 @@ def main(config: AgentConfig) -> int:
     spec = config.spec
     keys = RunKeys(config.run_id)
     mpc = take_mpc(spec.vtype, params)
-    with ZenohBus.open(client_config(config.endpoint,
-                                     allow_hostname=config.allow_hostname)) as bus:
+    with ZenohBus.open(client_config(config.endpoint, allow_hostname=config.allow_hostname,
+                                     security=config.security)) as bus:
         realtime = config.realtime is not None
         core = AgentCore(bus, keys, spec, params, realtime=realtime, mpc=mpc)
 
