@@ -15,13 +15,27 @@ Use::
         watch = bus.watch_liveliness("sf/r1/cav/*/alive", on_alive, on_gone)
         token.undeclare()          # on_gone("sf/r1/cav/v1/alive") is called
         sub.undeclare()
+
+Identities: an InMemoryBus given an ``access`` table (``common/access.py``, the same one the
+router's access control is built from) hands each node its own handle, ``bus.node(name)``,
+which is a Bus too. What a node may not publish (or declare as a token) is dropped and counted
+in ``bus.denied`` (``{(name, key): count}``), as the router drops it; a node is delivered only
+what it may receive or watch. So ``bus.node("v2").publish(keys.assign("v1"), ...)`` reaches
+nobody, as on a secure Zenoh run::
+
+    bus = InMemoryBus(access=Access("r1", {"v1": Role.VEHICLE, "coordinator": Role.COORDINATOR}))
+    v1, coord = bus.node("v1"), bus.node("coordinator")
 """
 
 from __future__ import annotations
 
 import re
 import threading
-from typing import Callable, Protocol
+from collections import Counter
+from typing import TYPE_CHECKING, Callable, Protocol
+
+if TYPE_CHECKING:
+    from signalfree.common.access import Access
 
 Handler = Callable[[str, bytes], None]  # (key, payload)
 KeyHandler = Callable[[str], None]  # (key)
@@ -82,13 +96,27 @@ class InMemoryBus:
     publishing from a handler is allowed (delivered depth-first).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, access: Access | None = None) -> None:
         self._lock = threading.RLock()
         self._subs: dict[int, tuple[re.Pattern[str], Handler]] = {}
         self._tokens: dict[int, str] = {}
         self._watchers: dict[int, tuple[re.Pattern[str], KeyHandler, KeyHandler]] = {}
         self._next = 0
         self.closed = False
+        self.access = access
+        self.denied: Counter[tuple[str, str]] = Counter()  # (node, key) -> messages refused
+
+    def node(self, name: str) -> NodeBus:
+        """The handle of node ``name`` (the bus needs an ``access`` table that names it)."""
+        if self.access is None:
+            raise ValueError("an InMemoryBus without an access table has no node handles")
+        if name not in self.access.nodes:
+            raise ValueError(f"no node {name!r} in the access table")
+        return NodeBus(self, name)
+
+    def _deny(self, name: str, key: str) -> None:
+        with self._lock:
+            self.denied[(name, key)] += 1
 
     def _id(self) -> int:
         self._next += 1
@@ -147,3 +175,54 @@ class InMemoryBus:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class NodeBus:
+    """One node's handle on an :class:`InMemoryBus` with an access table: the same Bus, with
+    the router's rules applied to what this node says and is told (see the module docstring)."""
+
+    def __init__(self, bus: InMemoryBus, name: str) -> None:
+        self._bus = bus
+        self.name = name
+        self._access = bus.access
+
+    @property
+    def closed(self) -> bool:
+        return self._bus.closed
+
+    def publish(self, key: str, payload: bytes) -> None:
+        if not self._access.may_publish(self.name, key):
+            return self._bus._deny(self.name, key)
+        self._bus.publish(key, payload)
+
+    def subscribe(self, key_expr: str, handler: Handler) -> Handle:
+        access, name = self._access, self.name
+
+        def deliver(key: str, payload: bytes) -> None:
+            if access.may_receive(name, key):
+                handler(key, payload)
+
+        return self._bus.subscribe(key_expr, deliver)
+
+    def liveliness_token(self, key: str) -> Handle:
+        if not self._access.may_token(self.name, key):
+            self._bus._deny(self.name, key)
+            return _Handle(lambda: None)
+        return self._bus.liveliness_token(key)
+
+    def watch_liveliness(self, key_expr: str, on_alive: KeyHandler,
+                         on_gone: KeyHandler) -> Handle:
+        access, name = self._access, self.name
+
+        def alive(key: str) -> None:
+            if access.may_watch(name, key):
+                on_alive(key)
+
+        def gone(key: str) -> None:
+            if access.may_watch(name, key):
+                on_gone(key)
+
+        return self._bus.watch_liveliness(key_expr, alive, gone)
+
+    def close(self) -> None:
+        """A node's handle does not close the shared bus."""

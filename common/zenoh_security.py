@@ -16,15 +16,17 @@ A node needs ``manifest.json``, ``ca.pem`` and its own ``nodes/<name>/``; the ro
 Identity is Zenoh's own ``transport/auth/usrpwd`` (the username is the node's name: ``v03``,
 ``coordinator``, ``recorder``, ``launcher``); with TLS the link is mutual TLS as well (a client
 without a certificate of the run's CA is refused at connect). Authorisation is Zenoh's
-``access_control`` on the router, default deny, built by :func:`acl_dict` from the manifest:
+``access_control`` on the router, default deny, built by :func:`acl_dict` from the manifest
+and the one table of who may say what (``common/access.py``, which the in-memory bus enforces
+too):
 
 - a vehicle ``v`` may publish (put, liveliness token, queryable and reply of Zenoh's advanced
   publisher) only ``cav/v/{announce,plan,event,alive}``, subscribe only to ``cav/v/{assign,
   relay}``, and watch ``coord/alive``;
 - the coordinator may publish ``cav/*/{assign,relay}`` and ``coord/{event,alive}``, and
   subscribe to every announce, plan and vehicle token;
-- an observer (recorder, launcher) may subscribe to everything of the run and declare only its
-  own token (``recorder/alive``); it publishes nothing;
+- the recorder and an observer (the launcher) may subscribe to everything of the run; they
+  publish nothing (the recorder declares its token ``recorder/alive``);
 - a router (router-to-router links) may do anything.
 
 Use::
@@ -45,10 +47,10 @@ import json
 import os
 import secrets
 from dataclasses import dataclass
-from enum import StrEnum
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from signalfree.common.access import PUBLISH, RECEIVE, TOKENS, WATCH, Role, keys_for
 from signalfree.common.errors import ConfigError, CredentialsError
 from signalfree.common.keys import ROOT, check_id
 
@@ -61,13 +63,6 @@ RECORDER = "recorder"
 LAUNCHER = "launcher"
 ROUTER = "router"
 CERT_DAYS = 30  # a run's certificates: long enough for any run, short enough to expire
-
-
-class Role(StrEnum):
-    VEHICLE = "vehicle"
-    COORDINATOR = "coordinator"
-    OBSERVER = "observer"  # recorder, launcher: subscribe to everything, publish nothing
-    ROUTER = "router"
 
 
 # Every ACL message type of zenoh 1.x, in the groups the rules below use.
@@ -150,7 +145,7 @@ def _write_secret(path: Path, data: bytes) -> None:
 
 
 def default_nodes(vehicles: Iterable[str]) -> dict[str, Role]:
-    nodes = {ROUTER: Role.ROUTER, COORDINATOR: Role.COORDINATOR, RECORDER: Role.OBSERVER,
+    nodes = {ROUTER: Role.ROUTER, COORDINATOR: Role.COORDINATOR, RECORDER: Role.RECORDER,
              LAUNCHER: Role.OBSERVER}
     for vid in vehicles:
         check_id("vehicle id", vid)
@@ -339,7 +334,9 @@ def _with_adv(keys: list[str]) -> list[str]:
 
 
 def acl_dict(run_id: str, nodes: Mapping[str, Role]) -> dict[str, Any]:
-    """The router's ``access_control`` section for these nodes (default deny)."""
+    """The router's ``access_control`` section for these nodes (default deny), from the one
+    table of ``common/access.py``: a node may put, declare tokens and answer queries on its
+    PUBLISH and TOKENS keys, and subscribe to (and be sent) its RECEIVE and WATCH keys."""
     p = f"{ROOT}/{check_id('run id', run_id)}"
     rules: list[dict] = []
     subjects: list[dict] = []
@@ -347,35 +344,19 @@ def acl_dict(run_id: str, nodes: Mapping[str, Role]) -> dict[str, Any]:
     for i, (name, role) in enumerate(nodes.items()):
         sid = f"s{i}"
         subjects.append({"id": sid, "usernames": [name]})
-        if role == Role.VEHICLE:
-            own = _with_adv([f"{p}/cav/{name}/{kind}"
-                             for kind in ("announce", "plan", "event", "alive")])
-            inbox = _with_adv([f"{p}/cav/{name}/assign", f"{p}/cav/{name}/relay"])
-            watch = [f"{p}/coord/alive"]
-            mine = [_rule(f"{sid}-publish", _PUBLISH, ["ingress"], own),
-                    _rule(f"{sid}-inbox-in", _SUBSCRIBE_IN, ["ingress"], inbox),
-                    _rule(f"{sid}-inbox-out", _SUBSCRIBE_OUT, ["egress"], inbox),
-                    _rule(f"{sid}-watch-in", _SUBSCRIBE_IN, ["ingress"], watch),
-                    _rule(f"{sid}-watch-out", _SUBSCRIBE_OUT, ["egress"], watch)]
-        elif role == Role.COORDINATOR:
-            own = _with_adv([f"{p}/cav/*/assign", f"{p}/cav/*/relay", f"{p}/coord/event",
-                             f"{p}/coord/alive"])
-            inbox = _with_adv([f"{p}/cav/*/announce", f"{p}/cav/*/plan", f"{p}/cav/*/alive"])
-            mine = [_rule(f"{sid}-publish", _PUBLISH, ["ingress"], own),
-                    _rule(f"{sid}-inbox-in", _SUBSCRIBE_IN, ["ingress"], inbox),
-                    _rule(f"{sid}-inbox-out", _SUBSCRIBE_OUT, ["egress"], inbox)]
-        elif role == Role.OBSERVER:
-            everything = [f"{p}/**", f"{p}/**/@adv/**"]
-            mine = [_rule(f"{sid}-watch-in", _SUBSCRIBE_IN, ["ingress"], everything),
-                    _rule(f"{sid}-watch-out", _SUBSCRIBE_OUT, ["egress"], everything)]
-            if name == RECORDER:
-                mine.append(_rule(f"{sid}-token", ["liveliness_token"], ["ingress"],
-                                  [f"{p}/recorder/alive"]))
-        else:  # a router: other routers of the mesh forward everything
+        if role == Role.ROUTER:  # other routers of the mesh forward everything
             mine = [_rule(f"{sid}-all", _ALL, ["ingress", "egress"], ["**", "**/@adv/**"])]
-        if role != Role.ROUTER:
-            mine.append(_rule(f"{sid}-where", _PUBLISH_OUT, ["egress"],
-                              [f"{p}/**", f"{p}/**/@adv/**"]))
+        else:
+            own = _with_adv(keys_for(run_id, PUBLISH, role, name)
+                            + keys_for(run_id, TOKENS, role, name))
+            inbox = _with_adv(keys_for(run_id, RECEIVE, role, name)
+                              + keys_for(run_id, WATCH, role, name))
+            mine = [_rule(f"{sid}-inbox-in", _SUBSCRIBE_IN, ["ingress"], inbox),
+                    _rule(f"{sid}-inbox-out", _SUBSCRIBE_OUT, ["egress"], inbox),
+                    _rule(f"{sid}-where", _PUBLISH_OUT, ["egress"],
+                          [f"{p}/**", f"{p}/**/@adv/**"])]
+            if own:
+                mine.insert(0, _rule(f"{sid}-publish", _PUBLISH, ["ingress"], own))
         rules += mine
         policies.append({"id": f"p{i}", "rules": [r["id"] for r in mine], "subjects": [sid]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,

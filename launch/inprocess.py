@@ -17,11 +17,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from signalfree.common.access import Access
 from signalfree.common.bus import InMemoryBus
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import PlanMessage, decode_message
 from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
+from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER, default_nodes
 from signalfree.coordinator.node import Coordinator
 from signalfree.vehicle_agent.agent import AgentCore, AgentSpec
 from signalfree.vehicle_agent.mpc import LocalMpc
@@ -32,6 +34,7 @@ class InProcessResult:
     plans: dict[str, list[PlanMessage]] = field(default_factory=dict)
     coordinator: dict = field(default_factory=dict)
     agent_dropped: dict = field(default_factory=dict)
+    denied: dict = field(default_factory=dict)  # (node, key) -> messages the access table refused
 
 
 def agent_specs(scenario: Scenario) -> list[AgentSpec]:
@@ -44,13 +47,16 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
     keys = RunKeys(run_id)
     result = InProcessResult()
     mpcs: dict[str, LocalMpc] = {}
-    with InMemoryBus() as bus:
+    # Every node on its own handle, under the access table of a secure run: what a node may not
+    # say is dropped, as the router would (common/access.py).
+    access = Access(run_id, default_nodes(v.vid for v in scenario.vehicles))
+    with InMemoryBus(access=access) as bus:
         def collect(key: str, payload: bytes) -> None:
             msg = decode_message(payload)
             if isinstance(msg, PlanMessage):
                 result.plans.setdefault(msg.vid, []).append(msg)
 
-        bus.subscribe(keys.all_plans(), collect)
+        bus.node(LAUNCHER).subscribe(keys.all_plans(), collect)
         recorder = writer = None
         if record_path is not None:
             from signalfree.launch.recording import LogWriter
@@ -59,16 +65,16 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             writer = LogWriter(record_path)
             for name, data in (metadata or {}).items():
                 writer.add_metadata(name, data)
-            recorder = Recorder(bus, keys, writer, mode="sim")
+            recorder = Recorder(bus.node(RECORDER), keys, writer, mode="sim")
             recorder.start()
-        coordinator = Coordinator(bus, keys, roster=scenario.roster())
+        coordinator = Coordinator(bus.node(COORDINATOR), keys, roster=scenario.roster())
         coordinator.start()
         agents = []
         for spec in agent_specs(scenario):
             # One MPC per vehicle, as in the distributed run (its warm state is its own).
             mpc = LocalMpc(spec.vtype, params)
             mpcs[spec.vid] = mpc
-            agents.append(AgentCore(bus, keys, spec, params, mpc=mpc, pid=0))
+            agents.append(AgentCore(bus.node(spec.vid), keys, spec, params, mpc=mpc, pid=0))
         for agent in agents:
             agent.start()
         pending = list(agents)
@@ -88,6 +94,7 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             agent.stop()
             result.agent_dropped[agent.spec.vid] = dict(agent.stats.dropped)
         result.coordinator = coordinator.counters.to_dict()
+        result.denied = dict(bus.denied)
         coordinator.close()
         if recorder is not None:
             recorder.stop()
