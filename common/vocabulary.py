@@ -83,6 +83,14 @@ class DropReason(StrEnum):
     OUT_OF_ORDER_K = "out_of_order_k"
     AFTER_EXIT = "after_exit"
     AFTER_VANISHED = "after_vanished"
+    # coordinator, a plan no genuine sender makes (coordinator.plan_check):
+    PLAN_NOT_FINITE = "plan_not_finite"  # a NaN or infinite number
+    PLAN_TIME_ORDER = "plan_time_order"  # time not moving forward, pred_t not from t upward
+    PLAN_SPEED = "plan_speed"  # a speed or kinetic energy negative or above v_max (+5 %)
+    PLAN_INCONSISTENT = "plan_inconsistent"  # disagrees with the sender's announce or last plan
+    # the bus seam and the router's limits:
+    OVERSIZED = "oversized"  # a payload above the bus's size limit
+    RATE_LIMITED = "rate_limited"  # a sender above its rate limit
     # agent (vehicle_agent.agent):
     WRONG_VID = "wrong_vid"  # an assignment for another vid
     UNEXPECTED_SENDER = "unexpected_sender"  # a relayed plan from a CAV that is no predecessor

@@ -72,6 +72,7 @@ from signalfree.common.messages import (
     PlanMessage,
 )
 from signalfree.common.vocabulary import DropReason, EventName
+from signalfree.coordinator.plan_check import PlanLimits, check_plan
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +167,7 @@ class _Cav:
     history: list[bytes] = field(default_factory=list)  # plans (and a vanished event), in order
     last_k: int | None = None
     last_t: float | None = None
+    last_plan: PlanMessage | None = None  # the last accepted plan (plan_check compares to it)
     n_plans: int = 0
     exited: bool = False
     vanished: bool = False
@@ -180,10 +182,11 @@ class ExchangeBook:
     """
 
     def __init__(self, roster: Sequence[tuple[str, float]] | None = None, *,
-                 roster_tol_s: float = 1e-6) -> None:
+                 roster_tol_s: float = 1e-6, limits: PlanLimits | None = None) -> None:
         if not (roster_tol_s >= 0.0 and math.isfinite(roster_tol_s)):
             raise ConfigError(f"roster_tol_s must be a finite number >= 0, got {roster_tol_s!r}")
         self._tol = float(roster_tol_s)
+        self._limits = limits  # plan_check's road limits (None: the parameter-free checks)
         self._cavs: dict[str, _Cav] = {}  # every accepted announcement, assigned or waiting
         self._order: list[str] = []  # assigned vids; index + 1 = crossing order
         self._last: dict[str, str] = {}  # direction -> last assigned vid of it
@@ -402,11 +405,16 @@ class ExchangeBook:
             if k > cav.last_k + 1:
                 # Kept: dropping it would drop every later plan of this sender too.
                 notes = (NOTE_K_GAP,)
-                self._note(NOTE_K_GAP)
         elif k < 0:
             return RelayDecision(vid, k, dropped=DROP_OUT_OF_ORDER_K, detail=f"k={k} < 0")
+        reason, detail = check_plan(plan, cav.last_plan, vtype=cav.announce.vtype,
+                                    limits=self._limits)
+        if reason is not None:
+            return RelayDecision(vid, k, dropped=reason, detail=detail)
+        for note in notes:
+            self._note(note)
         cav.history.append(bytes(payload))
-        cav.last_k, cav.last_t = k, plan.t
+        cav.last_k, cav.last_t, cav.last_plan = k, plan.t, plan
         cav.n_plans += 1
         left = plan.status == STATUS_EXIT
         if left:

@@ -49,6 +49,7 @@ from signalfree.common.messages import (
 from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.common.zenoh_security import NodeSecurity
 from signalfree.coordinator.exchange import SOURCE, ExchangeBook
+from signalfree.coordinator.plan_check import PlanLimits
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +114,7 @@ class Coordinator:
     ``timer``: how the grace is waited for, ``timer(delay_s, fn) -> handle with cancel()``
     (default :func:`thread_timer`; tests pass a fake and fire it themselves). It is called
     under the coordinator's lock, so it must not call ``fn`` before returning.
+    ``plan_limits``: the road's limits the plans are checked against (``plan_check``).
     ``emit_drop_events``: also publish an ``EventMessage(event="dropped")`` per drop, so a
     drop shows in the run's log and not only in this process's counters.
     """
@@ -120,13 +122,14 @@ class Coordinator:
     def __init__(self, bus: Bus, run_id: str | RunKeys,
                  roster: Sequence[tuple[str, float]] | None = None, *,
                  vanish_grace_s: float = 0.0, roster_tol_s: float = 1e-6,
-                 emit_drop_events: bool = True, timer: TimerFactory = thread_timer) -> None:
+                 emit_drop_events: bool = True, timer: TimerFactory = thread_timer,
+                 plan_limits: PlanLimits | None = None) -> None:
         if not (isinstance(vanish_grace_s, (int, float)) and math.isfinite(vanish_grace_s)
                 and vanish_grace_s >= 0):
             raise ConfigError(f"vanish_grace_s must be a number >= 0, got {vanish_grace_s!r}")
         self._bus = bus
         self.keys = run_id if isinstance(run_id, RunKeys) else RunKeys(run_id)
-        self._book = ExchangeBook(roster, roster_tol_s=roster_tol_s)
+        self._book = ExchangeBook(roster, roster_tol_s=roster_tol_s, limits=plan_limits)
         self._grace = float(vanish_grace_s)
         self._emit_drops = emit_drop_events
         self._lock = threading.Lock()
@@ -437,6 +440,7 @@ class CoordinatorConfig:
     emit_drop_events: bool = True
     allow_hostname: bool = False  # docker-compose only: tcp/<service>:<port>
     security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
+    plan_limits: PlanLimits | None = None  # the road's limits for plan_check (None: no params)
 
     def __post_init__(self) -> None:
         if not isinstance(self.endpoint, str) or not self.endpoint:
@@ -489,7 +493,8 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
             with Coordinator(bus, config.run_id, config.roster,
                              vanish_grace_s=config.vanish_grace_s,
                              roster_tol_s=config.roster_tol_s,
-                             emit_drop_events=config.emit_drop_events) as coordinator:
+                             emit_drop_events=config.emit_drop_events,
+                             plan_limits=config.plan_limits) as coordinator:
                 # a signal ends the wait at once; ``stop`` (a caller's thread) within 0.5 s
                 while not signals.wait(0.5) and not stop.is_set():
                     pass

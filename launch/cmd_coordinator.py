@@ -26,11 +26,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def coordinator_config(args: argparse.Namespace, configuration):
     """The :class:`~signalfree.coordinator.node.CoordinatorConfig` of the scenario."""
     from signalfree.coordinator.node import CoordinatorConfig
+    from signalfree.coordinator.plan_check import PlanLimits
 
     roster = None if args.realtime else tuple(configuration.scenario.roster())
     return CoordinatorConfig(endpoint=args.endpoint, run_id=args.run_id, roster=roster,
                              allow_hostname=args.docker,
-                             security=node_security(args, COORDINATOR))
+                             security=node_security(args, COORDINATOR),
+                             plan_limits=PlanLimits.of(configuration.params))
 
 
 def command(args: argparse.Namespace) -> int:

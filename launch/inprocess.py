@@ -25,6 +25,7 @@ from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
 from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER, default_nodes
 from signalfree.coordinator.node import Coordinator
+from signalfree.coordinator.plan_check import PlanLimits
 from signalfree.vehicle_agent.agent import AgentCore, AgentSpec
 from signalfree.vehicle_agent.mpc import LocalMpc
 
@@ -67,7 +68,8 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
                 writer.add_metadata(name, data)
             recorder = Recorder(bus.node(RECORDER), keys, writer, mode="sim")
             recorder.start()
-        coordinator = Coordinator(bus.node(COORDINATOR), keys, roster=scenario.roster())
+        coordinator = Coordinator(bus.node(COORDINATOR), keys, roster=scenario.roster(),
+                                  plan_limits=PlanLimits.of(params))
         coordinator.start()
         agents = []
         for spec in agent_specs(scenario):

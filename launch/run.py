@@ -317,6 +317,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
     from signalfree.common.zenoh_config import client_config
     from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER
     from signalfree.coordinator.node import CoordinatorConfig
+    from signalfree.coordinator.plan_check import PlanLimits
     from signalfree.launch.recorder import RecorderConfig
     from signalfree.vehicle_agent.agent import AgentConfig, AgentSpec
 
@@ -393,7 +394,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
             roster = None if config.realtime else tuple(sc.roster())
             coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
                                           roster=roster, log_level="WARNING",
-                                          security=security(COORDINATOR))
+                                          security=security(COORDINATOR),
+                                          plan_limits=PlanLimits.of(params))
             procs["coordinator"] = ctx.Process(target=_coordinator_target, args=(coord_cfg,),
                                                name="coordinator")
             procs["coordinator"].start()

@@ -507,7 +507,8 @@ def test_over_real_zenoh_on_loopback() -> None:
                     vid=vid, vtype="bev", direction="N", t=t, v=5.0, pid=7).encode())
             assert AssignMessage.decode(wait_for(KEYS.assign("b"), 1)[0]).leader == "a"
             plans = [PlanMessage(vid="a", order=1, direction="N", vtype="bev", k=k, t=0.3 * k,
-                                 v=5.0, fuel_g=0.0, elec_J=0.0, soc=0.5, pred_t=(), pred_E=(),
+                                 v=5.0, fuel_g=0.0, elec_J=0.0, soc=0.5,
+                                 pred_t=(0.3 * k, 0.3 * k + 0.3), pred_E=(1e4, 1e4),
                                  solve_ms=1.0, status="optimal", pid=7).encode()
                      for k in range(5)]
             for p in plans:

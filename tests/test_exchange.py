@@ -27,8 +27,8 @@ def plan(book: ExchangeBook, vid: str, k: int, *, status: str = "optimal", pid: 
     a = book.assignment(vid) if book.is_assigned(vid) else None
     return PlanMessage(
         vid=vid, order=a.order if a else 1, direction=a.direction if a else "N", vtype="bev",
-        k=k, t=(t if t is not None else 0.2 * k), v=5.0, fuel_g=0.0, elec_J=10.0 * k, soc=0.6,
-        pred_t=() if status == "exit" else (0.2 * k, 0.2 * k + 0.4),
+        k=k, t=(t := t if t is not None else 0.2 * k), v=5.0, fuel_g=0.0, elec_J=10.0 * k,
+        soc=0.6, pred_t=() if status == "exit" else (t, t + 0.4),
         pred_E=() if status == "exit" else (1e4, 1.1e4), solve_ms=1.0, status=status, pid=pid)
 
 
