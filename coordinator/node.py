@@ -25,12 +25,14 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass, fields
 from types import MappingProxyType
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
 from signalfree.common.bus import Bus, Handle
+from signalfree.common.drop_tally import DEFAULT_INTERVAL_S, DropTally
 from signalfree.common.errors import (
     ConfigError,
     MessageError,
@@ -115,15 +117,19 @@ class Coordinator:
     (default :func:`thread_timer`; tests pass a fake and fire it themselves). It is called
     under the coordinator's lock, so it must not call ``fn`` before returning.
     ``plan_limits``: the road's limits the plans are checked against (``plan_check``).
-    ``emit_drop_events``: also publish an ``EventMessage(event="dropped")`` per drop, so a
-    drop shows in the run's log and not only in this process's counters.
+    ``emit_drop_events``: also publish ``EventMessage(event="dropped")`` events, so a drop
+    shows in the run's log and not only in this process's counters: at most one per reason
+    per ``drop_interval_s`` [s on ``clock``], with the count it stands for
+    (``common/drop_tally.py``), so a flood of junk is not echoed as a flood of events.
     """
 
     def __init__(self, bus: Bus, run_id: str | RunKeys,
                  roster: Sequence[tuple[str, float]] | None = None, *,
                  vanish_grace_s: float = 0.0, roster_tol_s: float = 1e-6,
                  emit_drop_events: bool = True, timer: TimerFactory = thread_timer,
-                 plan_limits: PlanLimits | None = None) -> None:
+                 plan_limits: PlanLimits | None = None,
+                 drop_interval_s: float = DEFAULT_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if not (isinstance(vanish_grace_s, (int, float)) and math.isfinite(vanish_grace_s)
                 and vanish_grace_s >= 0):
             raise ConfigError(f"vanish_grace_s must be a number >= 0, got {vanish_grace_s!r}")
@@ -132,6 +138,7 @@ class Coordinator:
         self._book = ExchangeBook(roster, roster_tol_s=roster_tol_s, limits=plan_limits)
         self._grace = float(vanish_grace_s)
         self._emit_drops = emit_drop_events
+        self._tally = DropTally(drop_interval_s, clock)
         self._lock = threading.Lock()
         self._outbox: deque[tuple[str, bytes]] = deque()
         self._draining = False
@@ -177,11 +184,14 @@ class Coordinator:
         with self._lock:
             if self._closed:
                 return
+            if self._emit_drops:
+                self._drop_events(self._tally.flush())
             self._closed = True
             timers = list(self._timers.values())
             self._timers.clear()
         for timer in timers:
             timer.cancel()
+        self._flush()
         handles = ([self._token] if self._token is not None else []) + self._handles[::-1]
         self._token, self._handles = None, []
         for handle in handles:
@@ -306,6 +316,7 @@ class Coordinator:
                 for target in decision.targets:
                     self._relay(target, payload)
                 if decision.left:
+                    self._drop_events(self._tally.flush())  # before the recorder may stop
                     timer = self._timers.pop(plan.vid, None)
                     if timer is not None:
                         timer.cancel()
@@ -392,10 +403,16 @@ class Coordinator:
         if self._emit_drops and not self._closed:
             if t is None:
                 t = self._book.last_sim_time(vid) if vid else None
-            self._event(EventMessage(
-                event=EventName.DROPPED, vid=vid, t=self._sim_now if t is None else t,
-                source=SOURCE, detail={"reason": reason, "key": self.keys.strip(key),
-                                       "detail": detail[:500]}))
+            self._drop_events(self._tally.add(reason, {
+                "vid": vid, "t": self._sim_now if t is None else t,
+                "key": self.keys.strip(key), "detail": detail[:500]}))
+
+    def _drop_events(self, due: list[tuple[str, dict]]) -> None:
+        for _, detail in due:
+            detail = dict(detail)
+            vid, t = detail.pop("vid"), detail.pop("t")
+            self._event(EventMessage(event=EventName.DROPPED, vid=vid, t=t, source=SOURCE,
+                                     detail=detail))
 
     def _publish(self, key: str, payload: bytes) -> None:
         self._outbox.append((key, payload))

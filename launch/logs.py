@@ -135,7 +135,9 @@ class RunLog:
         counts: Counter = Counter()
         for ev in self.events:
             if ev.event == EventName.DROPPED:
-                counts[str(ev.detail.get("reason", "dropped"))] += 1
+                n = ev.detail.get("count", 1)  # aggregated events (common/drop_tally.py)
+                counts[str(ev.detail.get("reason", "dropped"))] += (
+                    n if isinstance(n, int) and not isinstance(n, bool) and n > 0 else 1)
         counts["undecodable_in_log"] += self.undecodable + self.undecodable_events
         return {k: v for k, v in sorted(counts.items()) if v}
 

@@ -316,11 +316,28 @@ def test_malformed_messages_are_counted_not_fatal(bus) -> None:
         node.DROP_UNDECODABLE: 3, node.DROP_SCHEMA: 1, node.DROP_KEY_MISMATCH: 1,
         node.DROP_WRONG_KIND: 1, ex.DROP_WRONG_PID: 1, ex.DROP_DUPLICATE_K: 1,
         ex.DROP_UNASSIGNED: 1, ex.DROP_DUPLICATE_ANNOUNCE: 1}
-    assert c.dropped_total == 10 and c.events == {"dropped": 10}
+    # one event per reason at once; the two more undecodable ones wait for the interval
+    assert c.dropped_total == 10 and c.events == {"dropped": 8}
     assert len(tap.relays("b")) == 1  # only the good plan got through
     assert all(e.source == "coordinator" for e in tap.events("dropped"))
     b.plan(0)  # still working
     assert c.to_dict()["dropped"] == dict(c.dropped)
+    coordinator.close()  # flushes what is pending
+    assert sum(e.detail["count"] for e in tap.events("dropped")) == 10
+
+
+def test_a_flood_of_junk_is_one_event_per_reason_per_interval(bus) -> None:
+    now = [0.0]
+    coordinator, tap = start(bus, drop_interval_s=1.0, clock=lambda: now[0])
+    for i in range(1000):
+        bus.publish(KEYS.plan("a"), b"junk")
+        now[0] += 0.0015  # 1000 messages in 1.5 s
+    assert coordinator.counters.dropped == {node.DROP_UNDECODABLE: 1000}
+    counts = [e.detail["count"] for e in tap.events("dropped")]
+    assert counts == [1, 667]  # the first at once, then the ones of the next interval
+    coordinator.close()
+    counts = [e.detail["count"] for e in tap.events("dropped")]
+    assert len(counts) == 3 and sum(counts) == 1000
 
 
 def test_repeated_announcement_resends_the_assignment(bus) -> None:

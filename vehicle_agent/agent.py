@@ -36,6 +36,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from signalfree.common.bus import Bus
+from signalfree.common.drop_tally import DEFAULT_INTERVAL_S, DropTally
 from signalfree.common.errors import ConfigError, MessageError
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import (
@@ -81,7 +82,8 @@ class AgentStats:
 class AgentCore:
     def __init__(self, bus: Bus, keys: RunKeys, spec: AgentSpec, params: Params, *,
                  realtime: bool = False, mpc: LocalMpc | None = None,
-                 pid: int | None = None, hold_s: float = 10.0) -> None:
+                 pid: int | None = None, hold_s: float = 10.0,
+                 drop_interval_s: float = DEFAULT_INTERVAL_S) -> None:
         self.bus = bus
         self.keys = keys
         self.spec = spec
@@ -101,6 +103,7 @@ class AgentCore:
         self._early: list = []  # relayed messages that arrived before the assignment
         self.entered = False  # the entry hold has been decided
         self.hold_s_applied = 0.0
+        self._tally = DropTally(drop_interval_s)
 
     # -- bus --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -130,12 +133,18 @@ class AgentCore:
             self._token = None
 
     def _drop(self, reason: str, detail: str) -> None:
-        """Count, warn, and publish a ``dropped`` event, so the run's log and summary show it."""
+        """Count, warn, and publish ``dropped`` events, so the run's log and summary show it:
+        at most one per reason per interval, with its count (``common/drop_tally.py``)."""
         self.stats.dropped[reason] += 1
-        log.warning("%s: dropped a message (%s): %s", self.spec.vid, reason, detail)
-        self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
-            EventName.DROPPED, self.spec.vid, self.ctl.state.t_s, self.spec.vid,
-            {"reason": reason, "detail": detail[:200]}).encode())
+        if self.stats.dropped[reason] <= 3:  # a flood is counted, not logged line by line
+            log.warning("%s: dropped a message (%s): %s", self.spec.vid, reason, detail)
+        self._drop_events(self._tally.add(reason, {"detail": detail[:200]}))
+
+    def _drop_events(self, due) -> None:
+        for _, detail in due:
+            self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
+                EventName.DROPPED, self.spec.vid, self.ctl.state.t_s, self.spec.vid,
+                detail).encode())
 
     def _on_assign(self, key: str, payload: bytes) -> None:
         try:
@@ -245,6 +254,8 @@ class AgentCore:
                       v=state.speed_mps(mass), fuel_g=state.fuel_g, elec_J=state.elec_j,
                       soc=state.soc, pid=self.pid)
         if self.ctl.done:
+            with self.changed:
+                self._drop_events(self._tally.flush())  # before the exit ends the log
             msg = PlanMessage(**common, pred_t=(), pred_E=(), solve_ms=0.0, status=STATUS_EXIT,
                               used=())
             self.bus.publish(self.keys.plan(self.spec.vid), msg.encode())
