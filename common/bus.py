@@ -39,6 +39,13 @@ if TYPE_CHECKING:
 
 Handler = Callable[[str, bytes], None]  # (key, payload)
 KeyHandler = Callable[[str], None]  # (key)
+SizeHandler = Callable[[str, int], None]  # (key, payload size [bytes])
+
+# The largest payload a subscriber is handed [bytes]. A plan is about a kilobyte; anything
+# this big is junk or an attack, and handing it on would stall every reader. A larger one is
+# not delivered: the bus counts it (``oversized``, by key) and tells the subscriber's
+# ``on_oversized(key, size)`` if it gave one, so the node counts it as a drop.
+MAX_PAYLOAD_BYTES = 256 * 1024
 
 
 class Handle(Protocol):
@@ -50,7 +57,8 @@ class Bus(Protocol):
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe(self, key_expr: str, handler: Handler) -> Handle: ...
+    def subscribe(self, key_expr: str, handler: Handler,
+                  on_oversized: SizeHandler | None = None) -> Handle: ...
 
     def liveliness_token(self, key: str) -> Handle: ...
 
@@ -76,6 +84,20 @@ def key_expr_regex(key_expr: str) -> re.Pattern[str]:
     if pattern.endswith("(?:[^/]+/)*"):  # bare "**"
         pattern = "[^/]+(?:/[^/]+)*"
     return re.compile("^" + pattern + "$")
+
+
+def size_guard(handler: Handler, on_oversized: SizeHandler | None, limit: int,
+               counter: Counter, lock) -> Handler:
+    """``handler``, for payloads up to ``limit`` bytes; a larger one is counted in
+    ``counter[key]`` and reported to ``on_oversized`` instead (both buses use this)."""
+    def deliver(key: str, payload: bytes) -> None:
+        if len(payload) <= limit:
+            return handler(key, payload)
+        with lock:
+            counter[key] += 1
+        if on_oversized is not None:
+            on_oversized(key, len(payload))
+    return deliver
 
 
 class _Handle:
@@ -105,6 +127,8 @@ class InMemoryBus:
         self.closed = False
         self.access = access
         self.denied: Counter[tuple[str, str]] = Counter()  # (node, key) -> messages refused
+        self.max_payload_bytes = MAX_PAYLOAD_BYTES
+        self.oversized: Counter[str] = Counter()  # key -> payloads above max_payload_bytes
 
     def node(self, name: str) -> NodeBus:
         """The handle of node ``name`` (the bus needs an ``access`` table that names it)."""
@@ -128,10 +152,13 @@ class InMemoryBus:
         for handler in targets:
             handler(key, bytes(payload))
 
-    def subscribe(self, key_expr: str, handler: Handler) -> Handle:
+    def subscribe(self, key_expr: str, handler: Handler,
+                  on_oversized: SizeHandler | None = None) -> Handle:
+        deliver = size_guard(handler, on_oversized, self.max_payload_bytes, self.oversized,
+                             self._lock)
         with self._lock:
             i = self._id()
-            self._subs[i] = (key_expr_regex(key_expr), handler)
+            self._subs[i] = (key_expr_regex(key_expr), deliver)
         return _Handle(lambda: self._subs.pop(i, None))
 
     def liveliness_token(self, key: str) -> Handle:
@@ -195,14 +222,19 @@ class NodeBus:
             return self._bus._deny(self.name, key)
         self._bus.publish(key, payload)
 
-    def subscribe(self, key_expr: str, handler: Handler) -> Handle:
+    def subscribe(self, key_expr: str, handler: Handler,
+                  on_oversized: SizeHandler | None = None) -> Handle:
         access, name = self._access, self.name
 
         def deliver(key: str, payload: bytes) -> None:
             if access.may_receive(name, key):
                 handler(key, payload)
 
-        return self._bus.subscribe(key_expr, deliver)
+        def too_big(key: str, size: int) -> None:
+            if on_oversized is not None and access.may_receive(name, key):
+                on_oversized(key, size)
+
+        return self._bus.subscribe(key_expr, deliver, too_big)
 
     def liveliness_token(self, key: str) -> Handle:
         if not self._access.may_token(self.name, key):

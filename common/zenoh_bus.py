@@ -41,7 +41,16 @@ from typing import Any
 
 import zenoh
 
-from signalfree.common.bus import Handle, Handler, KeyHandler
+from collections import Counter
+
+from signalfree.common.bus import (
+    MAX_PAYLOAD_BYTES,
+    Handle,
+    Handler,
+    KeyHandler,
+    SizeHandler,
+    size_guard,
+)
 from signalfree.common.errors import ConfigError, SignalfreeError
 from signalfree.common.zenoh_config import endpoint_for, free_port, port_of, router_config
 
@@ -95,6 +104,8 @@ class ZenohBus:
         self._publishers: dict[str, Any] = {}
         self._declared: set[_Declared] = set()
         self.closed = False
+        self.max_payload_bytes = MAX_PAYLOAD_BYTES
+        self.oversized: Counter[str] = Counter()  # key -> payloads above max_payload_bytes
 
     @classmethod
     def open(cls, config: zenoh.Config) -> ZenohBus:
@@ -138,8 +149,12 @@ class ZenohBus:
                 return
             raise SignalfreeError(f"zenoh publish on {key} failed: {exc}") from exc
 
-    def subscribe(self, key_expr: str, handler: Handler) -> Handle:
-        call = _guarded(f"subscriber {key_expr}", handler)
+    def subscribe(self, key_expr: str, handler: Handler,
+                  on_oversized: SizeHandler | None = None) -> Handle:
+        """Payloads above ``max_payload_bytes`` are not handed to ``handler``: counted in
+        ``oversized`` and reported to ``on_oversized(key, size)`` (``bus.MAX_PAYLOAD_BYTES``)."""
+        call = _guarded(f"subscriber {key_expr}", size_guard(
+            handler, on_oversized, self.max_payload_bytes, self.oversized, self._lock))
 
         def on_sample(sample: zenoh.Sample) -> None:
             call(str(sample.key_expr), sample.payload.to_bytes())

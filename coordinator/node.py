@@ -165,9 +165,11 @@ class Coordinator:
             self._started = True
         k = self.keys
         try:
+            too_big = self._guard(self._on_oversized)
             self._handles.append(self._bus.subscribe(k.all_announces(),
-                                                     self._guard(self._on_announce)))
-            self._handles.append(self._bus.subscribe(k.all_plans(), self._guard(self._on_plan)))
+                                                     self._guard(self._on_announce), too_big))
+            self._handles.append(self._bus.subscribe(k.all_plans(), self._guard(self._on_plan),
+                                                     too_big))
             self._handles.append(self._bus.watch_liveliness(
                 k.all_alive(), self._guard(self._on_alive), self._guard(self._on_gone)))
             # Last: whoever sees this token knows every subscription above is in place.
@@ -264,6 +266,9 @@ class Coordinator:
             self._drop(key, vid_of(key) or "", reason, detail, None)
         self._flush()
         return None
+
+    def _on_oversized(self, key: str, size: int) -> None:
+        self._drop_early(key, DropReason.OVERSIZED, f"{size} bytes")
 
     def _on_announce(self, key: str, payload: bytes) -> None:
         with self._lock:

@@ -114,8 +114,11 @@ class AgentCore:
     def connect(self) -> None:
         """Subscribe to its assign and relay keys, then declare its liveliness token (its
         readiness: whoever sees the token knows the subscriptions are in place)."""
-        self._handles.append(self.bus.subscribe(self.keys.assign(self.spec.vid), self._on_assign))
-        self._handles.append(self.bus.subscribe(self.keys.relay(self.spec.vid), self._on_relay))
+        vid = self.spec.vid
+        self._handles.append(self.bus.subscribe(self.keys.assign(vid), self._on_assign,
+                                                self._on_oversized))
+        self._handles.append(self.bus.subscribe(self.keys.relay(vid), self._on_relay,
+                                                self._on_oversized))
         self._token = self.bus.liveliness_token(self.keys.alive(self.spec.vid))
 
     def announce(self) -> None:
@@ -135,16 +138,20 @@ class AgentCore:
     def _drop(self, reason: str, detail: str) -> None:
         """Count, warn, and publish ``dropped`` events, so the run's log and summary show it:
         at most one per reason per interval, with its count (``common/drop_tally.py``)."""
-        self.stats.dropped[reason] += 1
-        if self.stats.dropped[reason] <= 3:  # a flood is counted, not logged line by line
-            log.warning("%s: dropped a message (%s): %s", self.spec.vid, reason, detail)
-        self._drop_events(self._tally.add(reason, {"detail": detail[:200]}))
+        with self.changed:  # handlers run on several threads; the lock is re-entrant
+            self.stats.dropped[reason] += 1
+            if self.stats.dropped[reason] <= 3:  # a flood is counted, not logged line by line
+                log.warning("%s: dropped a message (%s): %s", self.spec.vid, reason, detail)
+            self._drop_events(self._tally.add(reason, {"detail": detail[:200]}))
 
     def _drop_events(self, due) -> None:
         for _, detail in due:
             self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
                 EventName.DROPPED, self.spec.vid, self.ctl.state.t_s, self.spec.vid,
                 detail).encode())
+
+    def _on_oversized(self, key: str, size: int) -> None:
+        self._drop(DropReason.OVERSIZED, f"{size} bytes on {self.keys.strip(key)}")
 
     def _on_assign(self, key: str, payload: bytes) -> None:
         try:
