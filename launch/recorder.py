@@ -69,8 +69,14 @@ META_RECORDING = "recording"  # run_id and mode of the recorder that wrote the l
 UNDECODABLE = "undecodable"  # the ``counts`` key of payloads that did not decode
 
 
+_MAX_SIM_S = 2.0 ** 63 / 1e9  # [s] the largest time an MCAP log time (u64 ns) holds, rounded
+
+
 def _sim_ns(t: Any) -> int | None:
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or t < 0:
+    """A message's sim time as log time [ns], or None when it is not one a log can hold (a
+    forged plan with t = 1e308 is recorded as undecodable, not a crash)."""
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) \
+            or not 0 <= t < _MAX_SIM_S:
         return None
     return int(round(t * 1e9))
 
