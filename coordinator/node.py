@@ -38,7 +38,6 @@ from signalfree.common.errors import (
     UnknownKeyError,
 )
 from signalfree.common.keys import RunKeys, check_id, vid_of
-from signalfree.common.signals import SignalStop
 from signalfree.common.messages import (
     AnnounceMessage,
     AssignMessage,
@@ -46,6 +45,7 @@ from signalfree.common.messages import (
     PlanMessage,
     decode_message,
 )
+from signalfree.common.signals import SignalStop
 from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.coordinator.exchange import SOURCE, ExchangeBook
 

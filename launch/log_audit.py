@@ -38,7 +38,6 @@ import sys
 from typing import Any
 
 
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", metavar="LOG", help="an MCAP log of a run")
     parser.add_argument("--json", action="store_true", help="print one JSON object")

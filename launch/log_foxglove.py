@@ -52,8 +52,8 @@ from pathlib import Path
 from typing import Any
 
 from signalfree.common.errors import ConfigError
-from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
 from signalfree.common.version import __version__
+from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
 from signalfree.launch.jsonsafe import json_safe
 from signalfree.launch.log_plot import DIRECTION_COLOURS, RunData, read_run, trip_costs_pence
 
@@ -172,12 +172,10 @@ def _frame_times_ns(run: RunData, rate_hz: float) -> list[int]:
 def write_view(run: RunData, out: str | os.PathLike[str], *, rate_hz: float = DEFAULT_RATE_HZ,
                point: PricePoint | None = None, overwrite: bool = True) -> ViewStats:
     """Write the Foxglove view file of ``run`` to ``out``."""
-    import numpy as np
-
     import foxglove
+    import numpy as np
     from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
     from foxglove.messages import SceneUpdate
-
     from signalfree.launch import foxglove_live as scene
 
     if not (isinstance(rate_hz, (int, float)) and 0 < rate_hz <= MAX_RATE_HZ):

@@ -38,11 +38,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from signalfree.launch.analysis.assessment import Assessment, assess
 from signalfree.common.errors import ConfigError, LogError
 from signalfree.common.keys import parse_key
 from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
+from signalfree.launch.analysis.assessment import Assessment, assess
 from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
 from signalfree.launch.analysis.trips import Trip
 

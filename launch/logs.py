@@ -44,6 +44,7 @@ that does not decode, is not a plan, or names another vid is skipped and counted
 from __future__ import annotations
 
 import os
+from collections import Counter
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -55,8 +56,6 @@ from signalfree.common.errors import (
     MessageError,
     SchemaVersionError,
 )
-from collections import Counter
-
 from signalfree.common.keys import parse_key, split_topic
 from signalfree.common.messages import SCHEMA_VERSION, EventMessage, PlanMessage, decode_message
 from signalfree.common.params import Params, RoadParams

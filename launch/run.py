@@ -9,9 +9,10 @@ fleet) deterministically and writes one MCAP log. The pieces:
    ready to solve within milliseconds of being started.
 2. This process opens the router (a Python Zenoh session in router mode on a free
    ``tcp/127.0.0.1`` port, multicast scouting off) and a client session for progress.
-3. The recorder, then the agents, then the coordinator are started; each waits for readiness
-   through liveliness tokens, never a sleep (agents announce themselves only once the
-   coordinator's token is there, so none of them solves while the others are still starting).
+3. The recorder, then the agents, then the coordinator are started (in real-time mode the
+   coordinator before the agents); each waits for readiness through liveliness tokens, never
+   a sleep (agents announce themselves only once the coordinator's token is there, so none of
+   them solves while the others are still starting).
 4. Agents exit after L+S; the recorder closes the log once every CAV's end is recorded (its
    exit plan, or the coordinator's ``vanished`` event for one that crashed).
 5. The summary is computed from the log itself (``launch/analysis/summary.py``, on the log's
@@ -28,8 +29,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import logging
+import math
 import os
 import sys
 import threading
@@ -256,11 +257,11 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
     from signalfree.common.errors import SignalfreeError
     from signalfree.common.keys import RunKeys
-    from signalfree.launch.analysis.prices import price
-    from signalfree.launch.analysis.run_metadata import params_record, scenario_record
     from signalfree.common.zenoh_bus import ZenohBus, open_router
     from signalfree.common.zenoh_config import client_config
     from signalfree.coordinator.node import CoordinatorConfig
+    from signalfree.launch.analysis.prices import price
+    from signalfree.launch.analysis.run_metadata import params_record, scenario_record
     from signalfree.launch.recorder import RecorderConfig
     from signalfree.vehicle_agent.agent import AgentConfig, AgentSpec
 
@@ -300,6 +301,15 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                 desc="signalfree run", file=sys.stderr, leave=False,
                                 disable=None)  # None: off when stderr is not a terminal
                 watch.on_plan = lambda msg: progress.update(1)
+            roster = None if config.realtime else tuple(sc.roster())
+            coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
+                                          roster=roster, log_level="WARNING")
+            if config.realtime:
+                # Real time: the coordinator first, so that each agent announces at its own
+                # admission time (or, when the machine is too slow for the pace, as soon as it
+                # is ready: agents start one by one in admission order, so announcements still
+                # arrive in that order and the crossing order stays the admission order).
+                _start_coordinator(ctx, procs, coord_cfg, watch, keys)
             # real time: sim time 0 is once every agent is likely up (they start one by one)
             epoch = time.time() + 1.0 + 0.3 * n if config.realtime else 0.0
             params_dict = params.to_dict()
@@ -320,15 +330,10 @@ def main(config: RunConfig) -> tuple[dict, int]:
                               or not p.is_alive(), 30.0):
                     ready_s.append(time.perf_counter() - t0)
             stats["agent_ready_s"] = ready_s
-            # agents announce themselves once the coordinator's token is there
-            roster = None if config.realtime else tuple(sc.roster())
-            coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
-                                          roster=roster, log_level="WARNING")
-            procs["coordinator"] = ctx.Process(target=_coordinator_target, args=(coord_cfg,),
-                                               name="coordinator")
-            procs["coordinator"].start()
-            if not watch.wait(lambda: keys.coordinator_alive() in watch.alive, 30.0):
-                raise SignalfreeError("the coordinator did not become ready")
+            if not config.realtime:
+                # deterministic: agents announce themselves once the coordinator's token is
+                # there, so none of them solves while the others are still starting
+                _start_coordinator(ctx, procs, coord_cfg, watch, keys)
             if config.kill_recorder_at_plans is not None:
                 stats["killed_recorder"] = _kill_recorder_once_logged(
                     watch, procs["recorder"], config.out, n, config.kill_recorder_at_plans,
@@ -456,6 +461,17 @@ def _kill_process(proc, name: str) -> dict:
     if note is not None:
         log.warning("kill -9 %s: %s", name, note)
     return {"killed": killed, "exitcode": proc.exitcode, "note": note}
+
+
+def _start_coordinator(ctx, procs: dict, coord_cfg, watch: _Watch, keys) -> None:
+    """Fork the coordinator and wait for its liveliness token (readiness)."""
+    from signalfree.common.errors import SignalfreeError
+
+    procs["coordinator"] = ctx.Process(target=_coordinator_target, args=(coord_cfg,),
+                                       name="coordinator")
+    procs["coordinator"].start()
+    if not watch.wait(lambda: keys.coordinator_alive() in watch.alive, 30.0):
+        raise SignalfreeError("the coordinator did not become ready")
 
 
 def _start_foxglove(bus, keys, config: RunConfig):

@@ -330,7 +330,7 @@ def test_a_value_is_reported_against_the_level_that_broke_it(tmp_path):
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (("--vehicles", "0"), "--vehicles must be at least 1"),
+    (("--vehicles", "0"), "--vehicles must be an integer in [1, 100000]"),
     (("--rate", "-5"), "--rate must be a positive number"),
     (("--rate", "nan"), "--rate must be a positive number"),
     (("--seed", "-1"), "--seed must be an integer >= 0"),

@@ -52,7 +52,6 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-
 from signalfree.common.errors import ConfigError
 from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params

@@ -19,9 +19,9 @@ from typing import Any, Mapping
 
 from signalfree.common.errors import LogError
 from signalfree.common.params import Params
-from signalfree.launch.recording import metadata_values, scenario_metadata
 from signalfree.common.scenario import Scenario
 from signalfree.common.version import __version__
+from signalfree.launch.recording import metadata_values, scenario_metadata
 
 
 def scenario_record(scenario: Scenario, params: Params) -> dict[str, str]:

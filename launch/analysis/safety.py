@@ -32,7 +32,6 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-
 from signalfree.common.params import RoadParams
 from signalfree.common.vocabulary import DIRECTIONS
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 from typing import Any, Iterable, Mapping
 
 import numpy as np
-
 from signalfree.launch.analysis.assessment import Assessment, status_counts
 
 

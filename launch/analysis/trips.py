@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
-
 from signalfree.common.messages import STATUS_EXIT, PlanMessage
 from signalfree.launch.analysis.safety import Trajectory
 
