@@ -50,6 +50,7 @@ from signalfree.common.messages import PlanMessage, decode_message
 from signalfree.common.params import Params
 from signalfree.launch.recording import META_PARAMS, META_SOFTWARE, LogReader, metadata_values
 from signalfree.common.version import __version__
+from signalfree.launch.jsonsafe import json_safe
 from signalfree.launch.logs import recorded_mode, recorded_run_id
 
 PLANS_BY = ("auto", "time", "used")  # --plans-by: auto, deterministic agent, real-time agent
@@ -74,7 +75,7 @@ class StepDifference:
     values: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_safe(asdict(self))
+        return json_safe(asdict(self))
 
 
 @dataclass
@@ -131,16 +132,6 @@ class CheckReport:
                 "mismatch_count": self.mismatch_count, "seconds": self.seconds,
                 "vehicles": {v: c.to_dict() for v, c in self.vehicles.items()},
                 "mismatches": [c.first.to_dict() for c in self.vehicles.values() if c.first]}
-
-
-def _json_safe(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, (list, tuple)):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _json_safe(x) for k, x in v.items()}
-    return v
 
 
 # -- the log's inputs ----------------------------------------------------------------------------
