@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 NS = 1e-9
@@ -107,6 +108,10 @@ def info(run) -> dict[str, Any]:
         "verdict": {"ok": assessment.ok, "violations": len(assessment.verdict.violations),
                     "warnings": len(assessment.verdict.warnings)},
         "metadata_records": sorted(md),
+        "parts": [{"index": p.index, "file": str(p.path), "truncated": p.truncated,
+                   "messages": p.messages} for p in run.parts],
+        "missing_parts": run.missing_parts,
+        "skipped": run.skipped,
     }
 
 
@@ -151,6 +156,14 @@ def format_info(d: dict[str, Any]) -> str:
         f"Start:         {_stamp(d['start_s'], base)}",
         f"End:           {_stamp(d['end_s'], base)}",
         f"Messages:      {d['messages']}",
+    ]
+    if len(d["parts"]) > 1 or d["missing_parts"]:
+        files = ", ".join(Path(p["file"]).name + (" (truncated)" if p["truncated"] else "")
+                          for p in d["parts"])
+        missing = (f"; MISSING part(s) {', '.join(map(str, d['missing_parts']))}"
+                   if d["missing_parts"] else "")
+        lines.append(f"Parts:         {len(d['parts'])} ({files}){missing}")
+    lines += [
         f"Verdict:       {'SAFE' if d['verdict']['ok'] else 'UNSAFE'} "
         f"({d['verdict']['violations']} violation(s), {d['verdict']['warnings']} warning(s);"
         " `signalfree audit` lists them)",
@@ -178,6 +191,10 @@ def format_info(d: dict[str, Any]) -> str:
     if d["undecodable_plans"] or d["duplicate_plans"]:
         lines.append(f"Plans skipped: {d['undecodable_plans']} undecodable, "
                      f"{d['duplicate_plans']} duplicate")
+    if d["skipped"]:
+        lines.append("Payloads skipped: " + ", ".join(f"{n} {why}"
+                                                      for why, n in d["skipped"].items())
+                     + " (plan and event topics)")
     unit = "sim s" if base == "sim" else "s"
     lines.append(f"Topics:        {len(d['topics'])}")
     width = max((len(t["topic"]) for t in d["topics"]), default=5)

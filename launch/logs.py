@@ -49,16 +49,12 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from signalfree.common.errors import (
-    ConfigError,
-    LogError,
-    MessageError,
-    SchemaVersionError,
-)
 from collections import Counter
 
+from signalfree.common.errors import ConfigError, LogError
+
 from signalfree.common.keys import parse_key, split_topic
-from signalfree.common.messages import SCHEMA_VERSION, EventMessage, PlanMessage, decode_message
+from signalfree.common.messages import EventMessage, PlanMessage
 from signalfree.common.params import Params, RoadParams
 from signalfree.common.scenario import Scenario
 from signalfree.common.vocabulary import EventName
@@ -69,8 +65,12 @@ from signalfree.launch.analysis.trips import Trip
 from signalfree.launch.recording import (
     META_PARAMS,
     META_SCENARIO,
+    SKIP_UNDECODABLE,
     LogReader,
+    PartInfo,
+    decode_payload,
     metadata_values,
+    part_path,
 )
 
 # one row per CAV and recorded step: the columns of RunLog.to_pandas()
@@ -102,6 +102,17 @@ class RunLog:
     plan_topics: dict[str, str] = field(default_factory=dict)  # vid -> topic
     events: list[EventMessage] = field(default_factory=list)  # every decodable event, in order
     undecodable_events: int = 0  # event-topic payloads that did not decode (skipped)
+    skipped: dict[str, int] = field(default_factory=dict)  # plan+event payloads, by reason
+
+    @property
+    def parts(self) -> list[PartInfo]:
+        """The parts of the split set read (one for an unsplit log)."""
+        return self.reader.parts()
+
+    @property
+    def missing_parts(self) -> list[int]:
+        """Indices of the parts of a split set that are missing (the rest was read)."""
+        return list(self.reader.missing_parts)
 
     @property
     def truncated(self) -> bool:
@@ -197,12 +208,11 @@ def _load_metadata(md: dict[str, dict[str, str]]) -> tuple[Scenario | None, Para
 
 
 def open_log(path: str | os.PathLike[str]) -> RunLog:
-    """Read the log at ``path`` (see the module docstring for what it gives and raises)."""
+    """Read the log at ``path``: a file, the first part of a split set or its folder (see
+    the module docstring for what it gives and raises)."""
     path = Path(path)
-    if not path.exists():
+    if not path.exists() and not part_path(path, 1).exists():
         raise ConfigError(f"{path}: no such file")
-    if path.is_dir():
-        raise ConfigError(f"{path} is a directory, not a log")
     try:
         reader = LogReader(path)
     except LogError as exc:
@@ -210,42 +220,32 @@ def open_log(path: str | os.PathLike[str]) -> RunLog:
             raise ConfigError(str(exc)) from exc
         raise
     try:
-        version = reader.schema_version()
-        if version is not None and version > SCHEMA_VERSION:
-            raise SchemaVersionError(
-                f"{path} was written with message schema {version}; this software reads "
-                f"{SCHEMA_VERSION}")
+        reader.check_schema()  # a newer schema in the metadata: refused (exit 2)
         scenario, params, note = _load_metadata(reader.metadata())
-        run = RunLog(path, reader, {}, scenario, params, note)
+        run = RunLog(reader.path, reader, {}, scenario, params, note)
         seen: dict[str, set[int]] = {}
+        skipped: Counter = Counter()
         for rec in reader.messages():
             if run.start_ns is None:
                 run.start_ns = rec.log_time_ns
             run.end_ns = rec.log_time_ns  # messages() is in log-time order
             parsed = parse_key(rec.topic)
             if parsed is not None and parsed.kind == "event":
-                try:
-                    ev = decode_message(rec.payload)
-                except (MessageError, SchemaVersionError):
-                    ev = None
+                ev, reason = decode_payload(rec.payload)
                 if isinstance(ev, EventMessage):
                     run.events.append(ev)
                 else:
                     run.undecodable_events += 1
+                    skipped[reason or SKIP_UNDECODABLE] += 1
                 continue
             vid = parsed.vid if parsed is not None and parsed.kind == "plan" else None
             if vid is None:
                 continue
             run.plan_topics.setdefault(vid, rec.topic)
-            try:
-                msg = decode_message(rec.payload)
-            except SchemaVersionError as exc:
-                raise SchemaVersionError(f"{path}: {rec.topic}: {exc}") from exc
-            except MessageError:
-                run.undecodable += 1
-                continue
+            msg, reason = decode_payload(rec.payload)
             if not isinstance(msg, PlanMessage) or msg.vid != vid:
-                run.undecodable += 1
+                run.undecodable += 1  # undecodable, a newer schema, oversized, not its plan
+                skipped[reason or SKIP_UNDECODABLE] += 1
                 continue
             ks = seen.setdefault(vid, set())
             if msg.k in ks:
@@ -255,6 +255,7 @@ def open_log(path: str | os.PathLike[str]) -> RunLog:
             run.plans.setdefault(vid, []).append(msg)
         for plans in run.plans.values():
             plans.sort(key=lambda m: m.k)
+        run.skipped = dict(sorted(skipped.items()))
         return run
     except BaseException:
         reader.close()

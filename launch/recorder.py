@@ -6,6 +6,11 @@ the router, records until SIGTERM/SIGINT or until every expected CAV's end is in
 exit plan, or the coordinator's ``vanished`` event for a CAV that crashed), then closes the log
 cleanly (summary and footer written).
 
+The log is a :class:`~signalfree.launch.recording.LogSetWriter`: one file, ``out``, unless
+``max_log_duration_s`` or ``max_log_size_mb`` split it into parts ``out``, ``<stem>_1.mcap``,
+... (``docs/logs.md``, *Split logs*); every part carries the ``recording``, ``scenario``
+and ``params`` records and its own ``part`` record.
+
 Each message is written on the topic of its full key expression with
 
 - ``publish_time`` = the sender's sim-time stamp (the message's ``t`` field) [ns];
@@ -59,7 +64,7 @@ from signalfree.common.vocabulary import EventName
 from signalfree.common.zenoh_bus import ZenohBus
 from signalfree.common.zenoh_config import check_endpoint, client_config
 from signalfree.coordinator.exchange import SOURCE as COORDINATOR
-from signalfree.launch.recording import META_PARAMS, META_SCENARIO, LogWriter
+from signalfree.launch.recording import META_PARAMS, META_SCENARIO, LogSetWriter, LogWriter
 
 log = logging.getLogger(__name__)
 
@@ -84,8 +89,8 @@ class Recorder:
     Thread-safe: the bus may call from any thread.
     """
 
-    def __init__(self, bus: Bus, keys: RunKeys, writer: LogWriter, *, mode: str = "sim",
-                 wall_clock_ns: Callable[[], int] = time.time_ns) -> None:
+    def __init__(self, bus: Bus, keys: RunKeys, writer: LogWriter | LogSetWriter, *,
+                 mode: str = "sim", wall_clock_ns: Callable[[], int] = time.time_ns) -> None:
         if mode not in MODES:
             raise ConfigError(f"recorder mode must be one of {MODES}, got {mode!r}")
         self._bus = bus
@@ -276,6 +281,8 @@ class RecorderConfig:
     flush_interval_s: float = 1.0
     overwrite: bool = False  # an existing ``out`` is a LogError unless this is set
     allow_hostname: bool = False
+    max_log_duration_s: float | None = None  # [s of log time] split the log (LogSetWriter)
+    max_log_size_mb: float | None = None  # [MB = 10^6 bytes] split the log
 
     def __post_init__(self) -> None:
         check_endpoint(self.endpoint, allow_hostname=self.allow_hostname)
@@ -288,12 +295,29 @@ class RecorderConfig:
         n = self.expected_exits
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 0):
             raise ConfigError(f"expected_exits must be an integer >= 0, got {n!r}")
-        for name in ("timeout_s", "flush_interval_s"):
+        for name in ("timeout_s", "flush_interval_s", "max_log_duration_s",
+                     "max_log_size_mb"):
             v = getattr(self, name)
-            if v is None and name == "timeout_s":
+            if v is None and name != "flush_interval_s":
                 continue
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 \
+                    or not math.isfinite(v):
                 raise ConfigError(f"{name} must be a positive number, got {v!r}")
+
+
+def _mb_bytes(mb: float | None) -> int | None:
+    return None if mb is None else max(1, round(mb * 1e6))
+
+
+def add_split_arguments(p: argparse.ArgumentParser) -> None:
+    """``--max-log-duration`` and ``--max-log-size``: the recorder's and ``signalfree run``'s."""
+    p.add_argument("--max-log-duration", type=float, default=None, metavar="SECONDS",
+                   dest="max_log_duration_s",
+                   help="split the log into parts of at most this much log time (sim seconds "
+                        "in sim mode): run.mcap, run_1.mcap, ... (docs/logs.md)")
+    p.add_argument("--max-log-size", type=float, default=None, metavar="MB",
+                   dest="max_log_size_mb",
+                   help="split the log into parts of about this many MB (10^6 bytes) on disk")
 
 
 def main(config: RecorderConfig) -> int:
@@ -303,8 +327,11 @@ def main(config: RecorderConfig) -> int:
     bus_config = client_config(config.endpoint, allow_hostname=config.allow_hostname)
     # The bus first: no router, no log file. Leaving the blocks closes the log before the bus.
     with ZenohBus.open(bus_config) as bus, \
-            LogWriter(config.out, flush_interval_s=config.flush_interval_s,
-                      overwrite=config.overwrite) as writer:
+            LogSetWriter(config.out, run_id=config.run_id,
+                         max_duration_s=config.max_log_duration_s,
+                         max_bytes=_mb_bytes(config.max_log_size_mb),
+                         flush_interval_s=config.flush_interval_s,
+                         overwrite=config.overwrite) as writer:
         writer.add_metadata(META_RECORDING, {"run_id": config.run_id, "mode": config.mode})
         writer.add_metadata(META_SCENARIO, dict(config.scenario))
         writer.add_metadata(META_PARAMS, dict(config.params))
@@ -317,13 +344,16 @@ def main(config: RecorderConfig) -> int:
             else:
                 done = recorder.wait_for_ends(config.expected_exits, config.timeout_s)
         counts = json.dumps(recorder.counts, sort_keys=True)
+    parts = writer.part_paths
+    where = (config.out if len(parts) == 1
+             else f"{config.out} ... {parts[-1].name} ({len(parts)} parts)")
     vanished = len(recorder.vanished - recorder.exited)
     why = (f"signal {signals.received}" if signals.received is not None
            else "timed out waiting for exits" if not done
            else "all exits recorded" if not vanished
            else f"all exits recorded, {vanished} CAV(s) vanished")
     print(f"recorder done ({why}): {recorder.total} message(s) {counts}, "
-          f"{recorder.exits} exit(s), {recorder.undecodable} undecodable -> {config.out}",
+          f"{recorder.exits} exit(s), {recorder.undecodable} undecodable -> {where}",
           flush=True)
     if config.expected_exits is not None and not done and signals.received is None:
         return 1
@@ -349,6 +379,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None, *,
     p.add_argument("--expected-exits", type=int, default=None)
     p.add_argument("--timeout", type=float, default=None, dest="timeout_s")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    add_split_arguments(p)
     p.add_argument("--docker", action="store_true",
                    help="docker-compose only: allow a service hostname in --endpoint")
     return p
@@ -372,7 +403,9 @@ def config_from_args(args: argparse.Namespace, *, scenario: Mapping[str, str] | 
     return RecorderConfig(endpoint=args.endpoint, run_id=args.run_id, out=args.out,
                           mode=args.mode, scenario=scenario, params=params,
                           expected_exits=args.expected_exits, timeout_s=args.timeout_s,
-                          overwrite=args.overwrite, allow_hostname=args.docker)
+                          overwrite=args.overwrite, allow_hostname=args.docker,
+                          max_log_duration_s=args.max_log_duration_s,
+                          max_log_size_mb=args.max_log_size_mb)
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -33,10 +33,13 @@ message of a newer schema raises :class:`~signalfree.common.errors.SchemaVersion
 
 from __future__ import annotations
 
+import heapq
 import io
 import json
 import logging
+import math
 import os
+import re
 import struct
 import tempfile
 import threading
@@ -73,6 +76,11 @@ META_SOFTWARE = "signalfree"  # written by every LogWriter: version, schema_vers
 META_SCENARIO = "scenario"
 META_PARAMS = "params"
 META_RECOVERED = "recovered"  # added by recover()
+META_PART = "part"  # every part of a split set (LogSetWriter): index, run id, set, times
+MAX_PAYLOAD_BYTES = 1024 * 1024  # [bytes] readers skip longer payloads (a plan is ~2 KB)
+SKIP_UNDECODABLE = "undecodable"  # decode_payload's reasons for skipping a payload
+SKIP_FOREIGN = "foreign_schema"
+SKIP_OVERSIZED = "oversized"
 DEFAULT_CHUNK_SIZE = 1024 * 1024  # [bytes] uncompressed; the flush interval usually ends a chunk
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
@@ -275,6 +283,12 @@ class LogWriter:
     def closed(self) -> bool:
         return self._closed
 
+    @property
+    def bytes_on_disk(self) -> int:
+        """Bytes written so far: the complete chunks and records, not the open chunk."""
+        with self._cond:
+            return self._file.tell()
+
     def __enter__(self) -> LogWriter:
         return self
 
@@ -425,19 +439,18 @@ def _match_topics(patterns: Iterable[str] | str | None, known: Iterable[str]) ->
     return out
 
 
-class LogReader:
-    """Any signalfree MCAP log, complete or truncated. Close it (or use ``with``).
+class LogFileReader:
+    """One MCAP file, complete or truncated (:class:`LogReader` reads a split set of them).
+    Close it (or use ``with``).
 
     A complete file is read through its index. A file without a valid footer and summary
     (its writer was killed) is read record by record instead: every complete chunk is kept,
-    the cut-off tail is not, and ``truncated`` is True. ``undecodable`` counts the messages
-    :meth:`decoded` skipped.
+    the cut-off tail is not, and ``truncated`` is True.
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         self.truncated = False
-        self.undecodable = 0
         try:
             self._file = open(self.path, "rb")  # noqa: SIM115 - closed in close()
         except OSError as exc:
@@ -518,7 +531,15 @@ class LogReader:
         """Messages in log-time order (ties in file order). ``topics``: topics or Zenoh key
         expressions (``sf/r1/cav/*/plan``); one that matches nothing raises MissingTopicError.
         """
-        wanted = _match_topics(topics, self.topics())
+        yield from self.iter_topics(_match_topics(topics, self.topics()))
+
+    def iter_topics(self, wanted: set[str] | None) -> Iterator[RecordedMessage]:
+        """Messages on the topics in ``wanted`` (None: all), in log-time order; a topic this
+        file does not have is no error (a split set's parts need not share topics)."""
+        if wanted is not None:
+            wanted = wanted & set(self.topics())
+            if not wanted:
+                return
         if self._scan is not None:
             for rec in self._scan.messages:
                 if wanted is None or rec.topic in wanted:
@@ -544,33 +565,471 @@ class LogReader:
         except ValueError as exc:
             raise LogError(f"{self.path}: bad schema_version {raw!r}") from exc
 
-    def decoded(self, topics: Iterable[str] | str | None = None, *,
-                strict: bool = False) -> Iterator[tuple[RecordedMessage, Any]]:
-        """``(record, message)`` pairs, decoded with ``messages.decode_message``.
+    def close(self) -> None:
+        self._file.close()
 
-        Raises SchemaVersionError if the log or a message has a newer schema than this
-        software. A payload that does not decode is skipped and counted in
-        :attr:`undecodable` (``strict=True``: raises MessageError instead).
-        """
+    def __enter__(self) -> LogFileReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# -- what every reader does with a payload ----------------------------------------------------
+def decode_payload(payload: bytes) -> tuple[Any, str | None]:
+    """``(message, None)``, or ``(None, reason)`` for a payload no reader may act on: reason
+    :data:`SKIP_OVERSIZED` (longer than :data:`MAX_PAYLOAD_BYTES`), :data:`SKIP_FOREIGN` (a
+    message of a newer ``schema``) or :data:`SKIP_UNDECODABLE` (anything else that
+    ``decode_message`` rejects). Never raises: one bad record cannot make a log unreadable."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return None, SKIP_OVERSIZED
+    try:
+        return decode_message(payload), None
+    except SchemaVersionError:
+        return None, SKIP_FOREIGN
+    except (MessageError, ValueError, TypeError, KeyError, OverflowError, RecursionError):
+        # decode_message raises MessageError; the rest guard against a decoder gap: a
+        # reader counts what it cannot read, it never stops on it
+        return None, SKIP_UNDECODABLE
+
+
+# -- split sets ------------------------------------------------------------------------------
+def part_path(first: str | os.PathLike[str], index: int) -> Path:
+    """Where part ``index`` of the set whose first part is ``first`` lives: ``first`` itself
+    for part 0, else beside it with ``_<index>`` before the suffix (``run.mcap``,
+    ``run_1.mcap``, ``run_2.mcap``, ...)."""
+    first = Path(first)
+    if isinstance(index, bool) or not isinstance(index, int) or index < 0:
+        raise LogError(f"a part index is an integer >= 0, got {index!r}")
+    return first if index == 0 else first.with_name(f"{first.stem}_{index}{first.suffix}")
+
+
+def _later_parts(first: Path) -> dict[int, Path]:
+    """index -> path of the files beside ``first`` named as its later parts (not opened)."""
+    rx = re.compile(re.escape(first.stem) + r"_([1-9][0-9]*)" + re.escape(first.suffix) + "$")
+    out: dict[int, Path] = {}
+    try:
+        names = os.listdir(first.parent if str(first.parent) else ".")
+    except OSError:
+        return out
+    for name in names:
+        m = rx.fullmatch(name)
+        if m is not None:
+            out[int(m.group(1))] = first.with_name(name)
+    return out
+
+
+@dataclass(frozen=True)
+class PartRecord:
+    """A part's ``part`` metadata record. ``first_ns``/``last_ns``/``messages``/``next`` are
+    known only from the record written when the part was closed (None in a cut-off part)."""
+
+    index: int
+    run_id: str
+    set_name: str  # the file name of the set's first part
+    first_ns: int | None = None  # smallest log time in the part [ns]
+    last_ns: int | None = None  # largest log time in the part [ns]
+    messages: int | None = None
+    next: bool | None = None  # the writer went on in part index + 1
+
+    def to_metadata(self) -> dict[str, str]:
+        out = {"index": str(self.index), "run_id": self.run_id, "set": self.set_name}
+        if self.messages is not None:
+            out.update({"first_log_time_ns": "" if self.first_ns is None else str(self.first_ns),
+                        "last_log_time_ns": "" if self.last_ns is None else str(self.last_ns),
+                        "messages": str(self.messages), "next": json.dumps(bool(self.next))})
+        return out
+
+    @staticmethod
+    def from_metadata(data: Mapping[str, str]) -> PartRecord | None:
+        """The record, or None if it is not a usable ``part`` record (then the file is read
+        as a log of its own)."""
+        try:
+            index = int(data["index"])
+            run_id, set_name = str(data["run_id"]), str(data["set"])
+            if index < 0 or not set_name:
+                return None
+            first = data.get("first_log_time_ns") or None
+            last = data.get("last_log_time_ns") or None
+            messages = data.get("messages")
+            nxt = data.get("next")
+            return PartRecord(index, run_id, set_name,
+                              None if first is None else int(first),
+                              None if last is None else int(last),
+                              None if messages is None else int(messages),
+                              None if nxt is None else nxt == "true")
+        except (KeyError, ValueError, TypeError):
+            return None
+
+
+def _part_record(reader: LogFileReader) -> PartRecord | None:
+    """The file's last ``part`` record (the closing one if the part was closed)."""
+    found = None
+    for name, data in reader.metadata_records():
+        if name == META_PART:
+            found = PartRecord.from_metadata(data) or found
+    return found
+
+
+class LogSetWriter:
+    """A log written as a split set, as rosbag2 splits a bag: same interface as
+    :class:`LogWriter` (``add_metadata``, ``write``, ``flush``, ``close``), thread-safe.
+
+    Part ``i`` is :func:`part_path` ``(path, i)``. Every part starts with the ``signalfree``
+    record, a ``part`` record (index, run id, set name) and every metadata record added so
+    far (so any part alone is auditable as far as it goes), and ends, when closed, with a
+    second ``part`` record that adds its first/last log time, message count and ``next``.
+    A part is closed (valid, indexed) and the next one opened before the first message whose
+    log time reaches the end of the part's window (windows of ``max_duration_s`` of log time
+    counted from the first message; a late message with an earlier log time stays in the
+    part being written, so in sim mode the parts' time ranges may overlap) or once the part
+    holds ``max_bytes`` on disk (checked per message, so it may overshoot by one chunk);
+    a part always holds at least one message. Neither limit: one file, as :class:`LogWriter`.
+
+    ``resume``: continue an existing set in a new part (the next free index; a restarted
+    recorder), never touching the parts on disk. Otherwise an existing part is replaced
+    only with ``overwrite`` (then stale later parts of the same set are removed first).
+    Other keyword arguments go to each part's :class:`LogWriter`.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, run_id: str,
+                 max_duration_s: float | None = None, max_bytes: int | None = None,
+                 resume: bool = False, overwrite: bool = True, **writer_args: Any) -> None:
+        if not isinstance(run_id, str) or not run_id:
+            raise LogError(f"run_id must be a non-empty string, got {run_id!r}")
+        if max_duration_s is not None and (isinstance(max_duration_s, bool) or not isinstance(
+                max_duration_s, (int, float)) or not math.isfinite(max_duration_s)
+                or max_duration_s <= 0):
+            raise LogError(f"max_duration_s must be a positive number, got {max_duration_s!r}")
+        if max_bytes is not None and (isinstance(max_bytes, bool)
+                                      or not isinstance(max_bytes, int) or max_bytes < 1):
+            raise LogError(f"max_bytes must be a positive integer, got {max_bytes!r}")
+        self.path = Path(path)
+        self.run_id = run_id
+        self._max_ns = None if max_duration_s is None else round(max_duration_s * 1e9)
+        self._max_bytes = max_bytes
+        self._args = writer_args
+        self._lock = threading.RLock()
+        self._sticky: list[tuple[str, dict[str, str]]] = []
+        self._anchor = 0  # [ns] log time of the first message: the duration windows' origin
+        self._window_end: int | None = None  # [ns] the part being written ends here
+        self.part_paths: list[Path] = []
+        self.messages_written = 0
+        later = _later_parts(self.path)
+        if resume:
+            on_disk = set(later) | ({0} if self.path.exists() else set())
+            index, replace = (max(on_disk) + 1 if on_disk else 0), False
+        else:
+            index, replace = 0, overwrite
+            if later and not overwrite:
+                raise LogError(f"{later[min(later)]} exists (a part of an earlier {self.path.name}"
+                               f" set); not overwriting it")
+            for p in later.values() if overwrite else ():
+                self._remove_stale(p)
+        self._open(index, overwrite=replace)
+
+    # -- the LogWriter interface --------------------------------------------------------
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Write a metadata record to this part and to every later one."""
+        if name == META_PART:
+            raise LogError(f"the {META_PART!r} record is the set writer's own")
+        data = _check_metadata(name, data)
+        with self._lock:
+            self._writer.add_metadata(name, data)
+            self._sticky.append((name, data))
+
+    def write(self, topic: str, payload: bytes, publish_time_ns: int, log_time_ns: int) -> None:
+        with self._lock:
+            _check_time("log_time_ns", log_time_ns)
+            if self._full(log_time_ns) and self._count:
+                self._close_part(next_part=True)
+                self._open(self._index + 1, overwrite=False)
+            self._writer.write(topic, payload, publish_time_ns, log_time_ns)
+            self._count += 1
+            self.messages_written += 1
+            self._first = log_time_ns if self._first is None else min(self._first, log_time_ns)
+            self._last = log_time_ns if self._last is None else max(self._last, log_time_ns)
+
+    def flush(self) -> None:
+        with self._lock:
+            self._writer.flush()
+
+    def flush_if_due(self) -> bool:
+        with self._lock:
+            return self._writer.flush_if_due()
+
+    def close(self) -> None:
+        """Close the part being written (its closing ``part`` record says ``next: false``)."""
+        with self._lock:
+            if self._writer.closed:
+                return
+            self._close_part(next_part=False)
+
+    @property
+    def closed(self) -> bool:
+        return self._writer.closed
+
+    @property
+    def current_path(self) -> Path:
+        return self._writer.path
+
+    @property
+    def flushes(self) -> int:
+        return self._writer.flushes
+
+    def __enter__(self) -> LogSetWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- internals ---------------------------------------------------------------------
+    def _full(self, log_time_ns: int) -> bool:
+        if self._max_ns is not None:
+            if self._window_end is None:
+                self._anchor, self._window_end = log_time_ns, log_time_ns + self._max_ns
+            elif log_time_ns >= self._window_end:
+                # windows of max_ns from the first message, so a part never ends before its
+                # window does, however out of order the log times come (sim mode: every
+                # agent keeps its own sim time); empty windows are skipped
+                n = (log_time_ns - self._anchor) // self._max_ns + 1
+                self._window_end = self._anchor + n * self._max_ns
+                return True
+        return self._max_bytes is not None and self._writer.bytes_on_disk >= self._max_bytes
+
+    def _open(self, index: int, *, overwrite: bool) -> None:
+        path = part_path(self.path, index)
+        writer = LogWriter(path, overwrite=overwrite, **self._args)
+        try:
+            writer.add_metadata(META_PART, PartRecord(index, self.run_id,
+                                                      self.path.name).to_metadata())
+            for name, data in self._sticky:
+                writer.add_metadata(name, data)
+        except BaseException:
+            writer.close()
+            raise
+        self._writer, self._index = writer, index
+        self._count, self._first, self._last = 0, None, None
+        self.part_paths.append(path)
+
+    def _close_part(self, *, next_part: bool) -> None:
+        try:
+            self._writer.add_metadata(META_PART, PartRecord(
+                self._index, self.run_id, self.path.name, self._first, self._last,
+                self._count, next_part).to_metadata())
+        finally:
+            self._writer.close()
+
+    def _remove_stale(self, path: Path) -> None:
+        try:
+            with LogFileReader(path) as old:
+                rec = _part_record(old)
+        except LogError:
+            return  # not a log of ours: left alone (and never read as a part: no record)
+        if rec is not None and rec.set_name == self.path.name:
+            path.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class PartInfo:
+    """One part of the set a :class:`LogReader` read."""
+
+    index: int
+    path: Path
+    truncated: bool
+    messages: int
+    record: PartRecord | None  # its ``part`` record (None: not written as a part)
+
+
+def _resolve_first(path: Path) -> Path:
+    """The first part named by ``path``: the path itself, or for a folder the one log in it
+    (its ``.mcap`` files that are not ``<name>_<n>.mcap`` parts of another one)."""
+    if not path.is_dir():
+        return path
+    try:
+        names = sorted(n for n in os.listdir(path) if n.endswith(".mcap"))
+    except OSError as exc:
+        raise LogError(f"cannot read {path}: {exc}") from exc
+    rx = re.compile(r"(.+)_[1-9][0-9]*\.mcap")
+    firsts = set()
+    for name in names:
+        m = rx.fullmatch(name)
+        firsts.add(f"{m.group(1)}.mcap" if m is not None else name)
+    # a name that looks like a part but has no set beside it is a log of its own
+    if len(firsts) == 1 and not (path / next(iter(firsts))).exists() and len(names) == 1:
+        return path / names[0]  # one file that merely looks like a part
+    if len(firsts) != 1:
+        what = "no .mcap file" if not firsts else f"{len(firsts)} logs ({', '.join(sorted(firsts)[:4])})"
+        raise LogError(f"{path} is a folder with {what}; give one log")
+    return path / firsts.pop()
+
+
+class LogReader:
+    """Any signalfree log, complete or truncated, one file or a split set read as one run.
+    Close it (or use ``with``).
+
+    ``path``: a log file; the first part of a split set (``run.mcap``, whose ``part`` record
+    names it part 0: its later parts ``run_1.mcap``, ... beside it are read too); or a folder
+    holding one such log. A later part given by its own name is read alone (its metadata
+    makes it auditable as far as it goes). A part whose run id or set name differs from the
+    first's is not joined. Messages of the parts are merged in log-time order (ties: file
+    order, earlier part first), exactly as one unsplit file would give them; metadata is the
+    first readable part's. A missing part (a gap in the indices, or the last part's closing
+    record says another followed) is logged as one warning, listed in :attr:`missing_parts`,
+    and the rest is read; a missing first part too (then the next part's metadata serves).
+    Only when no part is left is it an error.
+
+    ``truncated``: some part has no valid footer (see :class:`LogFileReader`);
+    ``undecodable`` counts what :meth:`decoded` skipped (``skipped``: by reason).
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        given = Path(path)
+        first = _resolve_first(given)
+        self.path = first
+        self.undecodable = 0
+        self.skipped: dict[str, int] = {}
+        self.missing_parts: list[int] = []
+        self._files: list[LogFileReader] = []
+        self._infos: list[PartInfo] = []
+        try:
+            self._open(first)
+        except BaseException:
+            self.close()
+            raise
+        self.truncated = any(f.truncated for f in self._files)
+
+    def _open(self, first: Path) -> None:
+        later = _later_parts(first)
+        head: LogFileReader | None = None
+        if first.exists() or not later:
+            head = LogFileReader(first)  # raises for a missing or non-MCAP file
+            rec = _part_record(head)
+            self._add(head, 0 if rec is None else rec.index, rec)
+            if rec is None or rec.index != 0 or rec.set_name != first.name:
+                return  # not a set's first part: the file alone
+        set_rec = None if head is None else self._infos[0].record
+        for index in sorted(later):
+            try:
+                part = LogFileReader(later[index])
+            except LogError as exc:
+                log.warning("%s: part %d unreadable (%s); reading the rest", first, index, exc)
+                continue
+            rec = _part_record(part)
+            if (rec is None or rec.index != index or rec.set_name != first.name
+                    or (set_rec is not None and rec.run_id != set_rec.run_id)):
+                log.warning("%s: %s is not a part of this set; not read", first, part.path)
+                part.close()
+                continue
+            set_rec = set_rec or rec
+            self._add(part, index, rec)
+        if not self._files:
+            raise LogError(f"{first}: no part of the split set could be read")
+        have = [i.index for i in self._infos]
+        expected = set(range(max(have) + 1))
+        if self._infos[-1].record is not None and self._infos[-1].record.next:
+            expected.add(max(have) + 1)
+        self.missing_parts = sorted(expected - set(have))
+        if self.missing_parts:
+            names = ", ".join(part_path(first, i).name for i in self.missing_parts[:5])
+            log.warning("%s: split set is missing %d part(s) (%s); read the other %d",
+                        first, len(self.missing_parts), names, len(self._files))
+
+    def _add(self, reader: LogFileReader, index: int, rec: PartRecord | None) -> None:
+        self._files.append(reader)
+        self._infos.append(PartInfo(index, reader.path, reader.truncated,
+                                    reader.message_count(), rec))
+
+    # -- queries -----------------------------------------------------------------------
+    def parts(self) -> list[PartInfo]:
+        """The parts read, by index (one for an unsplit log)."""
+        return list(self._infos)
+
+    def read_stats(self) -> dict[str, int]:
+        """chunks, corrupt_chunks, orphans (messages whose channel was lost), bytes_read (up to
+        the end of the last complete record) and bytes_total, summed over the parts."""
+        total: dict[str, int] = {}
+        for f in self._files:
+            for k, v in f.read_stats().items():
+                total[k] = total.get(k, 0) + v
+        return total
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """Every metadata record of the first part read, by name (a repeated name: the last
+        one wins)."""
+        return self._files[0].metadata()
+
+    def metadata_records(self) -> list[tuple[str, dict[str, str]]]:
+        """Every metadata record of the first part read, in file order, repeats included."""
+        return self._files[0].metadata_records()
+
+    def topics(self) -> dict[str, int]:
+        """Message count per topic, topics in first-seen (channel) order, part by part."""
+        out: dict[str, int] = {}
+        for f in self._files:
+            for topic, n in f.topics().items():
+                out[topic] = out.get(topic, 0) + n
+        return out
+
+    def message_count(self) -> int:
+        return sum(self.topics().values())
+
+    def messages(self, topics: Iterable[str] | str | None = None) -> Iterator[RecordedMessage]:
+        """Messages in log-time order (ties in file order, across parts too). ``topics``:
+        topics or Zenoh key expressions (``sf/r1/cav/*/plan``); one that matches nothing
+        raises MissingTopicError."""
+        wanted = _match_topics(topics, self.topics())
+        if len(self._files) == 1:
+            yield from self._files[0].iter_topics(wanted)
+            return
+        yield from heapq.merge(*(f.iter_topics(wanted) for f in self._files),
+                               key=lambda rec: rec.log_time_ns)
+
+    def schema_version(self) -> int | None:
+        """The newest message schema a part was written with (None if none recorded)."""
+        versions = [v for v in (f.schema_version() for f in self._files) if v is not None]
+        return max(versions) if versions else None
+
+    def check_schema(self) -> None:
+        """Raise SchemaVersionError if a part's metadata says a newer message schema wrote it
+        (its layout may differ: refused, unlike one foreign message, which is skipped)."""
         version = self.schema_version()
         if version is not None and version > SCHEMA_VERSION:
             raise SchemaVersionError(
                 f"{self.path} was written with message schema {version}; this software "
                 f"reads {SCHEMA_VERSION}")
+
+    def decoded(self, topics: Iterable[str] | str | None = None, *,
+                strict: bool = False) -> Iterator[tuple[RecordedMessage, Any]]:
+        """``(record, message)`` pairs, decoded by :func:`decode_payload`.
+
+        Raises SchemaVersionError if the log's metadata has a newer schema than this software
+        (:meth:`check_schema`). A payload that is undecodable, of a newer message schema or
+        oversized is skipped and counted in :attr:`undecodable` and :attr:`skipped`
+        (``strict=True``: raises MessageError instead).
+        """
+        self.check_schema()
         for rec in self.messages(topics):
-            try:
-                msg = decode_message(rec.payload)
-            except SchemaVersionError:
-                raise  # a MessageError too, but never skipped
-            except MessageError as exc:
+            msg, reason = decode_payload(rec.payload)
+            if reason is not None:
                 if strict:
-                    raise MessageError(f"{rec.topic} at {rec.log_time_ns} ns: {exc}") from exc
+                    where = f"{rec.topic} at {rec.log_time_ns} ns"
+                    if reason == SKIP_OVERSIZED:
+                        raise MessageError(f"{where}: payload of {len(rec.payload)} bytes "
+                                           f"exceeds {MAX_PAYLOAD_BYTES}")
+                    try:
+                        decode_message(rec.payload)
+                    except MessageError as exc:
+                        raise type(exc)(f"{where}: {exc}") from exc
+                    raise MessageError(f"{where}: undecodable payload")
                 self.undecodable += 1
+                self.skipped[reason] = self.skipped.get(reason, 0) + 1
                 continue
             yield rec, msg
 
     def close(self) -> None:
-        self._file.close()
+        for f in self._files:
+            f.close()
 
     def __enter__(self) -> LogReader:
         return self
@@ -590,7 +1049,15 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
     """
     dst = Path(dst)
     with LogReader(src) as reader:
+        parts = reader.parts()
         records = reader.metadata_records()
+        if (len(parts) > 1 or reader.missing_parts) and any(
+                dst.resolve() == p.path.resolve() for p in parts):
+            raise LogError(f"{dst} is a part of the split set {reader.path.name}; recover "
+                           f"the set into a new file (it merges the parts)")
+        if len(parts) > 1 or dst.name != parts[0].path.name:
+            # a merged set, or a part under another name, is no part of a set any more
+            records = [(name, data) for name, data in records if name != META_PART]
         stats = reader.read_stats()
         fd, tmp = tempfile.mkstemp(prefix=dst.name + ".", suffix=".tmp", dir=dst.parent)
         os.close(fd)
@@ -610,6 +1077,8 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
                     "messages": str(count),
                     "bytes_read": str(stats["bytes_read"]),
                     "bytes_total": str(stats["bytes_total"]),
+                    "parts": str(len(parts)),
+                    "missing_parts": json.dumps(reader.missing_parts),
                 })
             os.replace(tmp, dst)
         except BaseException:

@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_configuration(p)  # --params --scenario --set --vehicles --rate --seed --fleet
     p.add_argument("--out", type=Path, help="log file (default signalfree-<run id>.mcap)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    from signalfree.launch.recorder import add_split_arguments
+
+    add_split_arguments(p)  # --max-log-duration, --max-log-size
     p.add_argument("--realtime", type=float, metavar="X",
                    help="pace by the wall clock at X times real time (not deterministic)")
     p.add_argument("--price", default="2022-10", help="price period for the costs")
@@ -84,6 +87,8 @@ class RunConfig:
     recorder_flush_interval_s: float = 1.0  # [s wall] RecorderConfig.flush_interval_s
     measure_relay: bool = False  # benchmarks: receipt time of every plan and of its relays
     sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
+    max_log_duration_s: float | None = None  # [s of log time] RecorderConfig's, splits the log
+    max_log_size_mb: float | None = None  # [MB] RecorderConfig's
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:
@@ -111,7 +116,19 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     price(args.price)  # an unknown period is a ConfigError now, not after the run
     return RunConfig(configuration.scenario, configuration.params, out, run_id, args.realtime,
                      args.price, args.timeout, not args.no_progress and not args.json,
-                     args.foxglove, args.overwrite, sources=dict(configuration.sources))
+                     args.foxglove, args.overwrite, sources=dict(configuration.sources),
+                     max_log_duration_s=_positive(args, "max_log_duration_s"),
+                     max_log_size_mb=_positive(args, "max_log_size_mb"))
+
+
+def _positive(args: argparse.Namespace, name: str) -> float | None:
+    from signalfree.common.errors import ConfigError
+
+    v = getattr(args, name, None)
+    if v is not None and not (0 < v < float("inf")):
+        raise ConfigError(f"--{name.removesuffix('_s').removesuffix('_mb').replace('_', '-')} "
+                          f"must be a positive number, got {v!r}")
+    return v
 
 
 def print_config(config: RunConfig) -> None:
@@ -287,7 +304,9 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 scenario=scenario_record(sc, params),
                 params=params_record(params, mode=mode, extra={"run_id": config.run_id}),
                 expected_exits=n, timeout_s=config.timeout_s, overwrite=config.overwrite,
-                flush_interval_s=config.recorder_flush_interval_s)
+                flush_interval_s=config.recorder_flush_interval_s,
+                max_log_duration_s=config.max_log_duration_s,
+                max_log_size_mb=config.max_log_size_mb)
             procs["recorder"] = ctx.Process(target=_recorder_target, args=(rec_cfg,),
                                             name="recorder")
             procs["recorder"].start()

@@ -382,9 +382,11 @@ def test_decoded_newer_message_schema(log_path: Path) -> None:
     data["schema"] = SCHEMA_VERSION + 1
     with LogWriter(log_path, clock=FakeClock()) as log:
         log.write(KEYS.plan("v1"), msgpack.packb(data), 1, 1)
-    with LogReader(log_path) as log:
+    with LogReader(log_path) as log:  # one foreign message is skipped, never fatal
+        assert list(log.decoded()) == []
+        assert log.undecodable == 1 and log.skipped == {"foreign_schema": 1}
         with pytest.raises(SchemaVersionError):
-            list(log.decoded())
+            list(log.decoded(strict=True))
 
 
 def test_decoded_newer_log_schema(log_path: Path) -> None:
