@@ -97,6 +97,8 @@ def _unpack(data: bytes) -> Any:
         return _DECODER.decode(data)
     except (msgspec.DecodeError, TypeError) as exc:
         raise MessageError(f"not a msgpack message: {exc}") from exc
+    except RecursionError:  # msgspec's answer to arrays nested thousands deep
+        raise MessageError("not a message: nested too deeply") from None
 
 
 def _validate_common(vid: str, direction: str | None = None, vtype: str | None = None) -> None:

@@ -44,11 +44,18 @@ from pathlib import Path
 from typing import Any
 
 from signalfree.common.bus import InMemoryBus
-from signalfree.common.errors import ConfigError, LogError, MessageError
+from signalfree.common.errors import ConfigError, LogError
 from signalfree.common.keys import RunKeys, vid_of
-from signalfree.common.messages import PlanMessage, decode_message
+from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
-from signalfree.launch.recording import META_PARAMS, META_SOFTWARE, LogReader, metadata_values
+from signalfree.launch.recording import (
+    META_PARAMS,
+    META_SOFTWARE,
+    LogReader,
+    decode_payload,
+    metadata_values,
+    part_path,
+)
 from signalfree.common.version import __version__
 from signalfree.launch.logs import recorded_mode, recorded_run_id
 
@@ -186,11 +193,7 @@ def _collect(reader: LogReader, keys: RunKeys, wanted: set[str] | None
             continue
         if rec.topic == keys.plan(vid):
             v = out.setdefault(vid, _VehicleLog())
-            try:
-                msg = decode_message(rec.payload)
-            except MessageError:  # SchemaVersionError (a LogError) goes up: exit 2
-                v.undecodable += 1
-                continue
+            msg, _ = decode_payload(rec.payload)  # undecodable, foreign, oversized: None
             if isinstance(msg, PlanMessage) and msg.vid == vid:
                 v.plans.append(msg)
             else:
@@ -331,10 +334,11 @@ def check_log(source: str | Path | LogReader, *, vehicles: Sequence[str] | None 
     if isinstance(source, LogReader):
         reader, opened = source, False
     else:
-        if not Path(source).is_file():
+        if not Path(source).exists() and not part_path(source, 1).exists():
             raise ConfigError(f"{source}: no such file")
-        reader, opened = LogReader(source), True
+        reader, opened = LogReader(source), True  # a split set's first part or folder too
     try:
+        reader.check_schema()
         md = reader.metadata()
         scenario, _ = load_run(md)
         params = recorded_params(md)

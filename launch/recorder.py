@@ -54,17 +54,22 @@ from signalfree.common.errors import (
     ConfigError,
     LogError,
     MessageError,
-    SchemaVersionError,
     SignalfreeError,
 )
 from signalfree.common.keys import RunKeys, check_id
-from signalfree.common.messages import STATUS_EXIT, EventMessage, PlanMessage, decode_message
+from signalfree.common.messages import STATUS_EXIT, EventMessage, PlanMessage
 from signalfree.common.signals import SignalStop
 from signalfree.common.vocabulary import EventName
 from signalfree.common.zenoh_bus import ZenohBus
 from signalfree.common.zenoh_config import check_endpoint, client_config
 from signalfree.coordinator.exchange import SOURCE as COORDINATOR
-from signalfree.launch.recording import META_PARAMS, META_SCENARIO, LogSetWriter, LogWriter
+from signalfree.launch.recording import (
+    META_PARAMS,
+    META_SCENARIO,
+    LogSetWriter,
+    LogWriter,
+    decode_payload,
+)
 
 log = logging.getLogger(__name__)
 
@@ -140,10 +145,9 @@ class Recorder:
     def _on_message(self, key: str, payload: bytes) -> None:
         wall = self._wall_ns()
         kind, t_ns, exit_vid, vanished_vid = UNDECODABLE, None, None, None
-        try:
-            msg = decode_message(payload)
-        except (MessageError, SchemaVersionError) as exc:
-            log.warning("recording an undecodable payload on %s: %s", key, exc)
+        msg, reason = decode_payload(payload)
+        if msg is None:
+            log.warning("recording a payload on %s that readers skip: %s", key, reason)
         else:
             t_ns = _sim_ns(getattr(msg, "t", None))
             if t_ns is None:
