@@ -11,8 +11,14 @@ A log that is not truncated is rewritten all the same (same messages, same metad
 atomically; an existing ``FIXED`` (``LOG`` itself included) is replaced only with
 ``--overwrite``.
 
+A split set (``LOG`` its first part or its folder, ``docs/logs.md``) is merged into one
+unsplit ``FIXED`` (its ``part`` records dropped; ``recovered`` says how many parts, and which
+were missing); ``FIXED`` may then not be one of its parts. A later part given alone is
+recovered alone, and in place (``-o LOG --overwrite``) it stays a part of its set.
+
 Exit codes: 0 written (truncated or not); 2 a missing or non-MCAP ``LOG``, an existing
-``FIXED`` without ``--overwrite``, an output directory that does not exist.
+``FIXED`` without ``--overwrite``, an output directory that does not exist, ``FIXED`` a part
+of the split set being merged.
 """
 
 from __future__ import annotations
@@ -31,13 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def command(args: argparse.Namespace) -> int:
     from signalfree.common.errors import ConfigError, LogError
-    from signalfree.launch.recording import recover
+    from signalfree.launch.recording import part_path, recover
 
     src, dst = Path(args.log), Path(args.out)
-    if not src.exists():
+    if not src.exists() and not part_path(src, 1).exists():
         raise ConfigError(f"{src}: no such file")
-    if src.is_dir():
-        raise ConfigError(f"{src} is a directory, not a log")
     if dst.is_dir():
         raise ConfigError(f"{dst} is a directory")
     if not dst.parent.exists():

@@ -31,14 +31,20 @@ messages by reason, from the events), ``log.path``.
     recorded_mode(reader)           # 'sim' or 'wall' (None if the log does not say)
     split_topic("sf/r1/cav/v03/plan")   # ('r1', 'cav/v03/plan') (common/keys.py)
 
+``path`` may be a split set's first part or its folder (``docs/logs.md``, *Split logs*): the
+parts are read as one run (``log.parts``, ``log.missing_parts``; a missing part is logged as
+one warning and the rest read).
+
 Errors: a missing or unreadable file is a ``ConfigError``; a file that is not MCAP a
-``NotALogError``; a log, or a plan message, of a newer message schema a
-``SchemaVersionError`` (both ``LogError``).
+``NotALogError``; a log whose metadata has a newer message schema a ``SchemaVersionError``
+(both ``LogError``). No message can raise: a payload that is undecodable, of a newer schema
+or oversized is skipped and counted (``log.skipped`` by reason; plan topics also in
+``log.undecodable``).
 
 Plans are taken from the topics ``.../cav/<vid>/plan`` only (relayed copies on
 ``.../cav/<vid>/relay`` are not counted again), and the vid is the topic's. A payload there
-that does not decode, is not a plan, or names another vid is skipped and counted in
-``undecodable``. Topics are parsed by ``common/keys.parse_key``.
+that does not decode (``recording.decode_payload``), is not a plan, or names another vid is
+skipped and counted in ``undecodable``. Topics are parsed by ``common/keys.parse_key``.
 """
 
 from __future__ import annotations

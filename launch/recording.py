@@ -27,8 +27,21 @@ Reading any log, complete or truncated::
 
     stats = recover("killed.mcap", "fixed.mcap")   # a valid file with what survived
 
-A file that is not MCAP raises :class:`~signalfree.common.errors.NotALogError`; a log or
-message of a newer schema raises :class:`~signalfree.common.errors.SchemaVersionError`.
+Split logs (``docs/logs.md``, *Split logs*): :class:`LogSetWriter` has the writer's interface
+and closes a part and opens the next at a log-time or size limit (``run.mcap``,
+``run_1.mcap``, ... : :func:`part_path`); :class:`LogReader` given the first part or its
+folder reads the set as one log (``reader.parts()``, ``reader.missing_parts``);
+:class:`LogFileReader` reads one file::
+
+    with LogSetWriter("run.mcap", run_id="r1", max_duration_s=600, max_bytes=50_000_000) as log:
+        log.add_metadata("scenario", ...)   # into every part
+        log.write(topic, payload, publish_time_ns=t_ns, log_time_ns=t_ns)
+
+:func:`decode_payload` is how every reader decodes: it never raises, and gives the reason a
+payload is skipped (undecodable, foreign schema, oversized). A file that is not MCAP raises
+:class:`~signalfree.common.errors.NotALogError`; a log whose metadata has a newer schema
+raises :class:`~signalfree.common.errors.SchemaVersionError` from :meth:`LogReader.decoded`
+and :meth:`LogReader.check_schema` (one message of a newer schema is skipped and counted).
 """
 
 from __future__ import annotations

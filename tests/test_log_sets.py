@@ -369,3 +369,61 @@ def test_a_folder_of_two_logs_is_exit_2(one, by_size, tmp_path, capsys) -> None:
     shutil.copy(by_size[0], folder / "b.mcap")
     code, _, err = run_cli(capsys, "info", folder)
     assert code == 2 and "2 logs" in err
+
+
+def test_recover_of_a_cut_part_in_place_keeps_it_in_its_set(by_time, tmp_path, capsys) -> None:
+    parts = _copy_set(by_time, tmp_path / "cut")
+    data = parts[-1].read_bytes()
+    parts[-1].write_bytes(data[: len(data) * 3 // 4])
+    with LogReader(parts[0]) as r:
+        assert r.truncated and [p.truncated for p in r.parts()][-1]
+    code, out, _ = run_cli(capsys, "recover", parts[-1], "-o", parts[-1], "--overwrite")
+    assert code == 0 and "was truncated" in out
+    with LogReader(parts[0]) as r:  # joined again, now complete
+        assert not r.truncated and [p.index for p in r.parts()] == list(range(len(parts)))
+
+
+def test_the_recorder_writes_a_split_set_that_reads_as_its_run(small_log, tmp_path) -> None:
+    """The recorder's handler over an InMemoryBus, the real run's messages published in
+    arrival order: the split log reads as the run (same plans, same assessment)."""
+    from signalfree.launch.recorder import Recorder
+
+    rid, meta, msgs = _arrival_order(small_log)
+    path = tmp_path / "rec.mcap"
+    with InMemoryBus() as bus, LogSetWriter(path, run_id=rid, clock=FakeClock(),
+                                            max_duration_s=3.0) as writer:
+        for name, data in meta:
+            writer.add_metadata(name, data)
+        with Recorder(bus, RunKeys(rid), writer) as rec:
+            for m in msgs:
+                bus.publish(m.topic, m.payload)
+            assert rec.wait_for_messages(len(msgs), timeout_s=30.0)
+    assert len(writer.part_paths) >= 4
+    with open_log(path) as split, open_log(small_log) as ref:
+        assert split.plans == ref.plans and split.events == ref.events
+        assert split.assessment().verdict == ref.assessment().verdict
+        assert split.assessment().travel == ref.assessment().travel
+
+
+@pytest.mark.slow
+def test_a_split_distributed_run_equals_the_unsplit_one(tmp_path) -> None:
+    """``signalfree run`` with ``--max-log-duration``: the same applied states and verdict as
+    the same deterministic run recorded to one file (and the summary read from the set)."""
+    from signalfree.common.params import Params
+    from signalfree.common.scenario import generate
+    from signalfree.launch.run import RunConfig, main
+
+    P = Params()
+    sc = generate(8, 700, 2, "mixed", P.road, P.body)
+    got = {}
+    for name, kw in (("one", {}), ("split", {"max_log_duration_s": 4.0})):
+        out = tmp_path / f"{name}.mcap"
+        summary, code = main(RunConfig(sc, P, out, f"split{name}", progress=False,
+                                       timeout_s=300, **kw))
+        assert code == 0, summary
+        with open_log(out) as run:
+            got[name] = (len(run.parts), {v: [(m.k, m.t, m.v, m.soc, m.status) for m in ms]
+                                          for v, ms in run.plans.items()},
+                         run.assessment().verdict)
+    assert got["one"][0] == 1 and got["split"][0] >= 3
+    assert got["one"][1:] == got["split"][1:]
