@@ -17,7 +17,6 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
-
 from signalfree.common.keys import RunKeys
 from signalfree.launch.log_audit import audit
 from signalfree.launch.log_check import _collect
@@ -32,8 +31,8 @@ from signalfree.launch.recording import (
     decode_payload,
 )
 
-N_LOGS = 40  # fuzzed logs
-PER_LOG = 260  # fuzzed messages in each (>= 10,000 in all)
+N_LOGS = 20  # fuzzed logs
+PER_LOG = 520  # fuzzed messages in each (>= 10,000 in all)
 # no shrinking: a failure prints its draws at once (shrinking a log of junk takes minutes)
 FUZZ = settings(max_examples=N_LOGS, deadline=None, derandomize=True, database=None,
                 phases=[Phase.explicit, Phase.generate],
@@ -223,7 +222,6 @@ def test_the_16_byte_plan_of_issue_12_no_longer_breaks_a_log(base, tmp_path, cap
     """``{"kind": "plan", "schema": 2}`` on a plan key made ``info``, ``audit`` and ``audit``
     after ``recover`` fail on the log for good; now it is one skipped, counted payload."""
     from conftest import run_cli
-
     from signalfree.common.errors import MessageError
     from signalfree.common.messages import decode_message
 

@@ -11,7 +11,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-
+from conftest import run_cli
 from signalfree.common.bus import InMemoryBus
 from signalfree.common.errors import ConfigError, LogError
 from signalfree.common.keys import RunKeys
@@ -29,8 +29,6 @@ from signalfree.launch.recording import (
     part_path,
 )
 
-from conftest import run_cli
-
 
 class FakeClock:
     def __init__(self) -> None:
@@ -40,7 +38,7 @@ class FakeClock:
         return self.now
 
 
-def _arrival_order(src: Path) -> tuple[str, list]:
+def _arrival_order(src: Path) -> tuple[str, list, list]:
     """The run id and messages of ``src`` in an order a recorder might receive them: blocks of
     50 reversed, so log times are out of order (as in sim mode, where each agent keeps its
     own sim time) and parts' time ranges overlap."""
@@ -68,7 +66,7 @@ def write_set(src: Path, dst: Path, **limits) -> list[Path]:
 
 def write_one(src: Path, dst: Path) -> Path:
     """The same messages, same order, as one unsplit file."""
-    rid, meta, msgs = _arrival_order(src)
+    _rid, meta, msgs = _arrival_order(src)
     with LogWriter(dst, clock=FakeClock(), chunk_size=8 * 1024) as w:
         for name, data in meta:
             w.add_metadata(name, data)
@@ -206,10 +204,10 @@ def test_replay_and_check_on_a_split_set(by_time, one, capsys) -> None:
 
 
 def test_plot_and_foxglove_on_a_split_set(by_time, capsys, tmp_path) -> None:
-    code, out, _ = run_cli(capsys, "plot", by_time[0].parent, "-o", tmp_path / "fig",
+    code, _, _ = run_cli(capsys, "plot", by_time[0].parent, "-o", tmp_path / "fig",
                            "--format", "png", "--dpi", "40")
     assert code == 0 and list((tmp_path / "fig").glob("*.png"))
-    code, out, _ = run_cli(capsys, "foxglove", by_time[0], "-o", tmp_path / "view.mcap")
+    code, _out, _ = run_cli(capsys, "foxglove", by_time[0], "-o", tmp_path / "view.mcap")
     assert code == 0 and (tmp_path / "view.mcap").stat().st_size > 0
 
 
@@ -263,7 +261,7 @@ def test_no_part_left_is_exit_2(tmp_path, capsys) -> None:
 
 def test_a_foreign_part_is_not_joined(by_time, tmp_path, caplog) -> None:
     parts = _copy_set(by_time, tmp_path / "foreign")
-    rid, meta, msgs = _arrival_order(by_time[0])
+    _rid, _meta, msgs = _arrival_order(by_time[0])
     parts[-1].unlink()
     with LogSetWriter(tmp_path / "other.mcap", run_id="someoneelse", clock=FakeClock()) as w:
         w.write(msgs[0].topic, msgs[0].payload, 1, 1)
