@@ -324,6 +324,19 @@ def add_split_arguments(p: argparse.ArgumentParser) -> None:
                    help="split the log into parts of about this many MB (10^6 bytes) on disk")
 
 
+def split_limits(args: argparse.Namespace) -> dict[str, float | None]:
+    """The split flags of :func:`add_split_arguments`, checked (ConfigError: not a positive
+    finite number), as ``RecorderConfig``/``RunConfig`` keyword arguments."""
+    out = {}
+    for flag, name in (("--max-log-duration", "max_log_duration_s"),
+                       ("--max-log-size", "max_log_size_mb")):
+        v = getattr(args, name, None)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{flag} must be a positive number, got {v!r}")
+        out[name] = v
+    return out
+
+
 def main(config: RecorderConfig) -> int:
     """Record one run. 0: stopped by a signal or every expected exit recorded; 1: timed out
     waiting for the expected exits (the log is still closed cleanly)."""
@@ -408,8 +421,7 @@ def config_from_args(args: argparse.Namespace, *, scenario: Mapping[str, str] | 
                           mode=args.mode, scenario=scenario, params=params,
                           expected_exits=args.expected_exits, timeout_s=args.timeout_s,
                           overwrite=args.overwrite, allow_hostname=args.docker,
-                          max_log_duration_s=args.max_log_duration_s,
-                          max_log_size_mb=args.max_log_size_mb)
+                          **split_limits(args))
 
 
 def cli(argv: list[str] | None = None) -> int:

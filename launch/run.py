@@ -53,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     from signalfree.launch.recorder import add_split_arguments
 
-    add_split_arguments(p)  # --max-log-duration, --max-log-size
+    add_split_arguments(p)  # --max-log-duration, --max-log-size (checked by split_limits)
     p.add_argument("--realtime", type=float, metavar="X",
                    help="pace by the wall clock at X times real time (not deterministic)")
     p.add_argument("--price", default="2022-10", help="price period for the costs")
@@ -112,23 +112,13 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     if not out.parent.is_dir():
         raise ConfigError(f"--out {out}: no such folder {out.parent} (create it first)")
     from signalfree.launch.analysis.prices import price
+    from signalfree.launch.recorder import split_limits
 
     price(args.price)  # an unknown period is a ConfigError now, not after the run
     return RunConfig(configuration.scenario, configuration.params, out, run_id, args.realtime,
                      args.price, args.timeout, not args.no_progress and not args.json,
                      args.foxglove, args.overwrite, sources=dict(configuration.sources),
-                     max_log_duration_s=_positive(args, "max_log_duration_s"),
-                     max_log_size_mb=_positive(args, "max_log_size_mb"))
-
-
-def _positive(args: argparse.Namespace, name: str) -> float | None:
-    from signalfree.common.errors import ConfigError
-
-    v = getattr(args, name, None)
-    if v is not None and not (0 < v < float("inf")):
-        raise ConfigError(f"--{name.removesuffix('_s').removesuffix('_mb').replace('_', '-')} "
-                          f"must be a positive number, got {v!r}")
-    return v
+                     **split_limits(args))
 
 
 def print_config(config: RunConfig) -> None:

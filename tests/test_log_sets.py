@@ -425,3 +425,10 @@ def test_a_split_distributed_run_equals_the_unsplit_one(tmp_path) -> None:
                          run.assessment().verdict)
     assert got["one"][0] == 1 and got["split"][0] >= 3
     assert got["one"][1:] == got["split"][1:]
+
+
+@pytest.mark.parametrize("argv", [["--max-log-size", "-1"], ["--max-log-duration", "nan"],
+                                  ["--max-log-duration", "0"]])
+def test_bad_split_flags_are_exit_2(argv, capsys) -> None:
+    code, _, err = run_cli(capsys, "run", *argv, "--vehicles", "2", "--print-config")
+    assert code == 2 and err.count("\n") == 1 and "must be a positive number" in err
