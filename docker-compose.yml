@@ -6,10 +6,11 @@
 # never run here: this machine has no Docker engine.
 #
 # Inside a container 127.0.0.1 is that container's own loopback, not the router's. So every
-# node reaches the router by its service name (tcp/router:7447, with --docker, the one flag
-# that lets a node accept a service hostname) and the router listens on tcp/0.0.0.0:7447 in
-# its own container (--listen, for docker-compose only). No port is published to the host;
-# multicast scouting stays off as everywhere (common/zenoh_config.py).
+# node reaches the router by its service name (tcp/router:7447) and the router listens on
+# tcp/0.0.0.0:7447 in its own container; both are off loopback, so each command carries the
+# one opt-in for that, --allow-remote. No port is published to the host; multicast scouting
+# stays off as everywhere (common/zenoh_config.py). A router per host, linked:
+# docker-compose.two-host.yml; on real machines: docs/deployment.md.
 #
 #   docker compose up --build --abort-on-container-exit --exit-code-from recorder
 #
@@ -38,7 +39,7 @@ x-agent: &agent
 services:
   router:
     <<: *node
-    command: ["signalfree", "router", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["signalfree", "router", "--listen", "tcp/0.0.0.0:7447", "--allow-remote"]
     healthcheck:
       # loopback of the router's own container: it listens on every interface there
       test: ["CMD", "python", "-c",
@@ -49,7 +50,7 @@ services:
 
   recorder:
     <<: *node
-    command: ["signalfree", "recorder", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "recorder", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--out", "/logs/demo.mcap", "--expected-exits", "20"]
     volumes:
       - ./logs:/logs
@@ -60,7 +61,7 @@ services:
   coordinator:
     <<: *node
     # roster: the admission times of the default scenario (the paper's)
-    command: ["signalfree", "coordinator", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "coordinator", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo"]
     depends_on:
       router:
@@ -70,81 +71,81 @@ services:
   # default scenario by its vid.
   agent-v01:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v01"]
   agent-v02:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v02"]
   agent-v03:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v03"]
   agent-v04:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v04"]
   agent-v05:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v05"]
   agent-v06:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v06"]
   agent-v07:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v07"]
   agent-v08:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v08"]
   agent-v09:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v09"]
   agent-v10:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v10"]
   agent-v11:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v11"]
   agent-v12:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v12"]
   agent-v13:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v13"]
   agent-v14:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v14"]
   agent-v15:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v15"]
   agent-v16:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v16"]
   agent-v17:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v17"]
   agent-v18:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v18"]
   agent-v19:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v19"]
   agent-v20:
     <<: *agent
-    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--docker",
+    command: ["signalfree", "agent", "--endpoint", "tcp/router:7447", "--allow-remote",
               "--run-id", "demo", "--vid", "v20"]

@@ -76,6 +76,16 @@ class RunKeys:
     def recorder_alive(self) -> str:
         return f"{self.prefix}/recorder/alive"
 
+    # router -> router (``launch/mesh.py``: readiness of ``run --routers N``)
+    def mesh_router(self, index: int) -> str:
+        """Liveliness token of the run's router number ``index`` (0: the hub)."""
+        if isinstance(index, bool) or not isinstance(index, int) or index < 0:
+            raise ConfigError(f"router index must be an integer >= 0, got {index!r}")
+        return f"{self.prefix}/mesh/router/{index}"
+
+    def mesh_routers(self) -> str:
+        return f"{self.prefix}/mesh/router/*"
+
     # wildcards
     def all_announces(self) -> str:
         return f"{self.prefix}/cav/*/announce"

@@ -3,7 +3,8 @@
 Every process of a run opens one :class:`ZenohBus` on a client config from
 ``signalfree.common.zenoh_config`` and closes it on the way out (a Zenoh session left open with
 a callback subscriber keeps a Python process from exiting). ``signalfree router`` holds a
-router-mode session from :func:`open_router`.
+router-mode session from :func:`open_router`, optionally linked to other routers
+(``connect=[...]``; ``launch/mesh.py`` builds a mesh of them for ``signalfree run --routers``).
 
 Use::
 
@@ -36,7 +37,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
@@ -48,6 +49,7 @@ from signalfree.common.zenoh_config import endpoint_for, free_port, port_of, rou
 log = logging.getLogger(__name__)
 
 ROUTER_PORT_ATTEMPTS = 8  # free_port() can race with another process binding the same port
+LinkHandler = Callable[[str, str], None]  # (remote locator, remote Zenoh id)
 
 
 class _Declared:
@@ -206,18 +208,40 @@ class ZenohBus:
 
 
 class RouterSession:
-    """A router-mode Zenoh session listening on one endpoint. Close it (or use ``with``)."""
+    """A router-mode Zenoh session listening on one endpoint. Close it (or use ``with``).
+
+    ``bus`` is a :class:`ZenohBus` on the router's own session (liveliness tokens and watches
+    of the router itself, as ``launch/mesh.py`` uses for readiness); closing the router
+    closes it. :meth:`watch_links` reports the router's links to other Zenoh nodes.
+    """
 
     def __init__(self, session: zenoh.Session, endpoint: str) -> None:
         self.session = session
         self.endpoint = endpoint
+        self.bus = ZenohBus(session)
 
     @property
     def port(self) -> int:
         return port_of(self.endpoint)
 
+    def watch_links(self, on_up: LinkHandler, on_down: LinkHandler) -> Handle:
+        """Call ``on_up(remote_locator, remote_zid)`` for each link of this router to another
+        node (router, peer or client), those present now included, and ``on_down`` with the
+        same arguments when one goes. ``remote_locator`` is the far end as Zenoh reports it
+        (``tcp/127.0.0.1:7448``): for a link this router opened, the endpoint it connected to.
+        The handlers run on Zenoh's threads; an exception in one is logged and swallowed."""
+        up = _guarded("link up", on_up)
+        down = _guarded("link down", on_down)
+
+        def on_event(event: Any) -> None:
+            link = event.link
+            (up if event.kind == zenoh.SampleKind.PUT else down)(str(link.dst), str(link.zid))
+
+        return self.bus._declare(lambda: self.session.info.declare_link_events_listener(
+            on_event, history=True))
+
     def close(self) -> None:
-        self.session.close()
+        self.bus.close()
 
     def __enter__(self) -> RouterSession:
         return self
@@ -227,26 +251,32 @@ class RouterSession:
 
 
 def open_router(port: int | None = None, *, listen: str | None = None,
-                allow_any_interface: bool = False) -> RouterSession:
+                connect: Iterable[str] = (), allow_remote: bool = False) -> RouterSession:
     """Open a router on ``tcp/127.0.0.1:<port>``; on a free port (retried on collision) when
-    ``port`` is None. ``listen`` (with ``allow_any_interface``) is for docker-compose only:
-    see ``zenoh_config``. The router listens once this returns.
+    ``port`` is None. ``connect``: other routers to link to (Zenoh retries an unreachable one
+    for ever, in the background: this does not wait for the links). ``listen`` off loopback,
+    and ``connect`` endpoints off loopback, need ``allow_remote``: see ``zenoh_config``. The
+    router listens once this returns.
 
-    Raises ConfigError if the endpoint cannot be bound.
+    Raises ConfigError if an endpoint is refused or the listen endpoint cannot be bound.
     """
+    connect = tuple(connect)
     if listen is not None:
         if port is not None:
             raise ConfigError("give at most one of port and listen")
-        config = router_config(listen=listen, allow_any_interface=allow_any_interface)
+        config = router_config(listen=listen, connect=connect, allow_remote=allow_remote)
         return RouterSession(_open(config, listen), listen)
     if port is not None:
-        return RouterSession(_open(router_config(port), endpoint_for(port)), endpoint_for(port))
+        config = router_config(port, connect=connect, allow_remote=allow_remote)
+        return RouterSession(_open(config, endpoint_for(port)), endpoint_for(port))
     last: ConfigError | None = None
     for _ in range(ROUTER_PORT_ATTEMPTS):
         candidate = free_port()
+        # built (and its endpoints checked) before the bind, so a refused endpoint is not
+        # mistaken for a port collision
+        config = router_config(candidate, connect=connect, allow_remote=allow_remote)
         try:
-            return RouterSession(_open(router_config(candidate), endpoint_for(candidate)),
-                                 endpoint_for(candidate))
+            return RouterSession(_open(config, endpoint_for(candidate)), endpoint_for(candidate))
         except ConfigError as exc:  # taken between free_port() and the bind: try another
             last = exc
     raise ConfigError(f"no free port for the router after {ROUTER_PORT_ATTEMPTS} tries: {last}")

@@ -1,9 +1,11 @@
-"""The one place that builds Zenoh configurations: loopback TCP only, no scouting.
+"""The one place that builds Zenoh configurations: loopback TCP by default, no scouting.
 
-Every process of a run talks to one router over ``tcp/127.0.0.1:<port>``. Multicast and
+Every process of a run talks to a router over ``tcp/127.0.0.1:<port>``. Multicast and
 gossip scouting are switched off everywhere, so a session never discovers (or is discovered
 by) anything it was not told about, and a client or peer listens nowhere (Zenoh's default peer
-listens on ``tcp/[::]:0``; these configs replace that with an empty list).
+listens on ``tcp/[::]:0``; these configs replace that with an empty list). A router may also
+connect to other routers (``connect``): a mesh of routers, one per host, that Zenoh keeps
+retrying to reach (never gives up, never exits for an unreachable peer).
 
 A configuration is first a plain dict, printable as JSON5 text (``--print-config``), and only
 then a ``zenoh.Config``.
@@ -12,23 +14,29 @@ Use::
 
     port = free_port()
     router = router_config(port)                    # mode router, listen tcp/127.0.0.1:port
+    linked = router_config(free_port(), connect=[endpoint_for(port)])   # linked to the first
     client = client_config(endpoint_for(port))      # mode client, connect to it, listen nowhere
     print(config_text(client_config_dict(endpoint_for(port))))
     listener, connector = peer_pair_configs()       # two peers for in-process tests
 
-Endpoints are validated: anything other than ``tcp/127.0.0.1:<port>`` raises
-:class:`~signalfree.common.errors.ConfigError`. Two flags exist for docker-compose only, where
-each process runs in its own container: ``allow_hostname=True`` accepts a service name
-(``tcp/router:7447``) to connect to, ``allow_any_interface=True`` lets the router listen on
-``tcp/0.0.0.0:<port>`` inside its container. Nothing else (tests, ``signalfree run``) sets them.
+Endpoints are validated by :func:`check_endpoint`. By default only ``tcp/127.0.0.1:<port>``
+passes; anything else raises :class:`~signalfree.common.errors.ConfigError`. One explicit
+opt-in, ``allow_remote=True`` (the ``--allow-remote`` flag of ``signalfree router`` and of the
+node commands; docker-compose and real multi-host deployments only, never a default, never in
+tests), also accepts another IPv4 address or a hostname (``tcp/router:7447``,
+``tcp/10.0.0.2:7447``), and, for a router's listen endpoint only, ``tcp/0.0.0.0:<port>``
+(every interface). No other protocol, no IPv6, no multicast address and no endpoint option
+(``#iface=...``) is ever accepted.
 """
 
 from __future__ import annotations
 
 import copy
+import ipaddress
 import json
 import re
 import socket
+from collections.abc import Iterable
 from typing import Any
 
 import zenoh
@@ -36,7 +44,8 @@ import zenoh
 from signalfree.common.errors import ConfigError
 
 LOOPBACK = "127.0.0.1"
-ANY_INTERFACE = "0.0.0.0"  # docker-compose only, see the module docstring
+ANY_INTERFACE = "0.0.0.0"  # a router's listen endpoint, with allow_remote only
+ALLOW_REMOTE_FLAG = "--allow-remote"  # the one opt-in, as the CLI spells it (error messages)
 CLIENT_MODES = ("client", "peer")
 
 _ENDPOINT = re.compile(r"^tcp/(?P<host>[^:/?#\[\]]+):(?P<port>[0-9]{1,5})$")
@@ -49,6 +58,14 @@ _SCOUTING: dict[str, Any] = {
     "delay": 0,
     "multicast": {"enabled": False},
     "gossip": {"enabled": False},
+}
+
+# A router's links to other routers: retried for ever (timeout -1), never a reason to exit, at
+# Zenoh's default pace (1 s, doubling to at most 4 s) made explicit so --print-config shows it.
+_ROUTER_CONNECT_RETRY: dict[str, Any] = {
+    "timeout_ms": -1,
+    "exit_on_failure": False,
+    "retry": {"period_init_ms": 1000, "period_max_ms": 4000, "period_increase_factor": 2},
 }
 
 
@@ -74,31 +91,43 @@ def endpoint_for(port: int, host: str = LOOPBACK) -> str:
     return f"tcp/{host}:{_check_port(port)}"
 
 
-def check_endpoint(endpoint: str, *, allow_hostname: bool = False,
-                   allow_any_interface: bool = False) -> str:
-    """Return ``endpoint`` if it is ``tcp/127.0.0.1:<port>``, else raise ConfigError.
+def check_endpoint(endpoint: str, *, allow_remote: bool = False,
+                   listen: bool = False) -> str:
+    """Return ``endpoint`` if it may be used, else raise ConfigError (one line).
 
-    ``allow_hostname`` (docker-compose only) also accepts ``tcp/<service-name>:<port>``;
-    ``allow_any_interface`` (docker-compose router only) also accepts ``tcp/0.0.0.0:<port>``.
-    No other address, protocol or endpoint option (``#iface=...``) is ever accepted.
+    Always: ``tcp/127.0.0.1:<port>``. With ``allow_remote`` (the ``--allow-remote`` opt-in)
+    also ``tcp/<IPv4 address>:<port>`` and ``tcp/<hostname>:<port>``, and, when ``listen``
+    (a router's own listen endpoint), ``tcp/0.0.0.0:<port>``. Never another protocol, IPv6, a
+    multicast or broadcast address, ``localhost`` (use 127.0.0.1) or an endpoint option.
     """
     if not isinstance(endpoint, str):
         raise ConfigError(f"endpoint must be a string, got {type(endpoint).__name__}")
     m = _ENDPOINT.match(endpoint)
     if m is None:
-        raise ConfigError(f"endpoint {endpoint!r} is not of the form tcp/127.0.0.1:<port>")
+        raise ConfigError(f"endpoint {endpoint!r} does not parse: expected tcp/<host>:<port>, "
+                          f"e.g. tcp/127.0.0.1:7447")
     host, port = m.group("host"), int(m.group("port"))
     _check_port(port)
     if host == LOOPBACK:
         return endpoint
-    if host == ANY_INTERFACE and allow_any_interface:
-        return endpoint
-    if allow_hostname and _HOSTNAME.match(host) and host.lower() != "localhost":
-        return endpoint
-    raise ConfigError(
-        f"endpoint {endpoint!r}: only tcp/127.0.0.1:<port> is allowed"
-        + ("" if allow_hostname else " (service hostnames only with allow_hostname, for "
-                                     "docker-compose)"))
+    try:
+        address = ipaddress.IPv4Address(host)
+    except ValueError:
+        address = None
+    if address is None and not (_HOSTNAME.match(host) and host.lower() != "localhost"):
+        raise ConfigError(f"endpoint {endpoint!r} does not parse: {host!r} is neither an IPv4 "
+                          f"address nor a hostname (use tcp/127.0.0.1:<port> on this machine)")
+    if address is not None and (address.is_multicast or address == ipaddress.IPv4Address(
+            "255.255.255.255")):
+        raise ConfigError(f"endpoint {endpoint!r}: a multicast or broadcast address is never "
+                          f"an endpoint")
+    if address is not None and address.is_unspecified and not listen:
+        raise ConfigError(f"endpoint {endpoint!r}: 0.0.0.0 is only a router's listen address, "
+                          f"nothing to connect to")
+    if not allow_remote:
+        raise ConfigError(f"endpoint {endpoint!r} is off 127.0.0.1: only tcp/127.0.0.1:<port> "
+                          f"is allowed unless you opt in with {ALLOW_REMOTE_FLAG}")
+    return endpoint
 
 
 def port_of(endpoint: str) -> int:
@@ -107,32 +136,45 @@ def port_of(endpoint: str) -> int:
 
 
 def router_config_dict(port: int | None = None, *, listen: str | None = None,
-                       allow_any_interface: bool = False) -> dict[str, Any]:
-    """Mode router, listening on ``tcp/127.0.0.1:<port>`` (or on ``listen``), connecting nowhere.
+                       connect: Iterable[str] = (),
+                       allow_remote: bool = False) -> dict[str, Any]:
+    """Mode router, listening on ``tcp/127.0.0.1:<port>`` (or on ``listen``), and linked to
+    the routers at ``connect`` (none by default), which Zenoh retries for ever.
 
-    Give exactly one of ``port`` and ``listen``; ``listen`` must pass :func:`check_endpoint`
-    (``tcp/0.0.0.0:<port>`` only with ``allow_any_interface``, for docker-compose).
+    Give exactly one of ``port`` and ``listen``. Every endpoint passes :func:`check_endpoint`
+    with ``allow_remote`` (``listen`` as a listen endpoint, so ``tcp/0.0.0.0:<port>`` is
+    possible with the opt-in). A ``connect`` endpoint given twice, or equal to the router's
+    own listen endpoint, is a ConfigError.
     """
     if (port is None) == (listen is None):
         raise ConfigError("give exactly one of port and listen")
+    if isinstance(connect, str):  # one endpoint, not its characters
+        raise ConfigError("connect must be a list of endpoints, not a string")
     endpoint = endpoint_for(port) if listen is None else check_endpoint(
-        listen, allow_any_interface=allow_any_interface)
+        listen, allow_remote=allow_remote, listen=True)
+    peers = [check_endpoint(e, allow_remote=allow_remote) for e in connect]
+    twice = sorted({e for e in peers if peers.count(e) > 1})
+    if twice:
+        raise ConfigError(f"connect endpoint(s) given twice: {', '.join(twice)}")
+    if endpoint in peers:
+        raise ConfigError(f"a router cannot connect to its own listen endpoint {endpoint}")
     return {
         "mode": "router",
         "listen": {"endpoints": [endpoint]},
-        "connect": {"endpoints": []},
+        "connect": {"endpoints": peers, **copy.deepcopy(_ROUTER_CONNECT_RETRY)},
         "scouting": copy.deepcopy(_SCOUTING),
     }
 
 
 def client_config_dict(endpoint: str, *, mode: str = "client",
-                       allow_hostname: bool = False) -> dict[str, Any]:
-    """Mode ``client`` (default) or ``peer``, connecting to ``endpoint``, listening nowhere."""
+                       allow_remote: bool = False) -> dict[str, Any]:
+    """Mode ``client`` (default) or ``peer``, connecting to ``endpoint``, listening nowhere.
+    ``allow_remote``: see :func:`check_endpoint`."""
     if mode not in CLIENT_MODES:
         raise ConfigError(f"mode must be one of {CLIENT_MODES}, got {mode!r}")
     return {
         "mode": mode,
-        "connect": {"endpoints": [check_endpoint(endpoint, allow_hostname=allow_hostname)]},
+        "connect": {"endpoints": [check_endpoint(endpoint, allow_remote=allow_remote)]},
         "listen": {"endpoints": []},
         "scouting": copy.deepcopy(_SCOUTING),
     }
@@ -162,16 +204,16 @@ def to_zenoh(config: dict[str, Any]) -> zenoh.Config:
 
 
 def router_config(port: int | None = None, *, listen: str | None = None,
-                  allow_any_interface: bool = False) -> zenoh.Config:
+                  connect: Iterable[str] = (), allow_remote: bool = False) -> zenoh.Config:
     """See :func:`router_config_dict`."""
-    return to_zenoh(router_config_dict(port, listen=listen,
-                                       allow_any_interface=allow_any_interface))
+    return to_zenoh(router_config_dict(port, listen=listen, connect=connect,
+                                       allow_remote=allow_remote))
 
 
 def client_config(endpoint: str, *, mode: str = "client",
-                  allow_hostname: bool = False) -> zenoh.Config:
+                  allow_remote: bool = False) -> zenoh.Config:
     """See :func:`client_config_dict`."""
-    return to_zenoh(client_config_dict(endpoint, mode=mode, allow_hostname=allow_hostname))
+    return to_zenoh(client_config_dict(endpoint, mode=mode, allow_remote=allow_remote))
 
 
 def peer_pair_configs(port: int | None = None) -> tuple[zenoh.Config, zenoh.Config]:

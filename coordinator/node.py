@@ -434,7 +434,7 @@ class CoordinatorConfig:
     vanish_grace_s: float = 0.5  # [s] wall time between a token going and "vanished"
     roster_tol_s: float = 1e-6  # [s] allowed |announced t - roster t|
     emit_drop_events: bool = True
-    allow_hostname: bool = False  # docker-compose only: tcp/<service>:<port>
+    allow_remote: bool = False  # the --allow-remote opt-in: an endpoint off 127.0.0.1
 
     def __post_init__(self) -> None:
         if not isinstance(self.endpoint, str) or not self.endpoint:
@@ -464,12 +464,12 @@ class CoordinatorConfig:
         return cls(**data)
 
 
-def _open_bus(endpoint: str, allow_hostname: bool = False) -> Bus:
+def _open_bus(endpoint: str, allow_remote: bool = False) -> Bus:
     # Imported here: the Zenoh bus is not needed (nor imported) by anything else in this module.
     from signalfree.common.zenoh_bus import ZenohBus
     from signalfree.common.zenoh_config import client_config
 
-    return ZenohBus.open(client_config(endpoint, allow_hostname=allow_hostname))
+    return ZenohBus.open(client_config(endpoint, allow_remote=allow_remote))
 
 
 def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> int:
@@ -480,7 +480,7 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
     logging.getLogger("signalfree").setLevel(level)
     stop = stop if stop is not None else threading.Event()
     with SignalStop(on_signal=None) as signals:
-        bus = _open_bus(config.endpoint, config.allow_hostname)
+        bus = _open_bus(config.endpoint, config.allow_remote)
         try:
             with Coordinator(bus, config.run_id, config.roster,
                              vanish_grace_s=config.vanish_grace_s,

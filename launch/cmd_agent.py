@@ -34,14 +34,14 @@ def agent_config(args: argparse.Namespace, configuration):
     spec = AgentSpec.of(configuration.scenario, v.vid)
     epoch = args.wall_epoch if args.wall_epoch is not None else time.time()
     return AgentConfig(args.endpoint, args.run_id, spec, configuration.params.to_dict(),
-                       args.realtime, epoch, allow_hostname=args.docker)
+                       args.realtime, epoch, allow_remote=args.allow_remote)
 
 
 def command(args: argparse.Namespace) -> int:
     from signalfree.common.zenoh_config import check_endpoint
     from signalfree.vehicle_agent.agent import main
 
-    check_endpoint(args.endpoint, allow_hostname=args.docker)
+    check_endpoint(args.endpoint, allow_remote=args.allow_remote)
     configuration = load_configuration(args)
     config = agent_config(args, configuration)  # an unknown --vid fails before printing
     if args.print_config:

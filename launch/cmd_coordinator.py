@@ -23,14 +23,14 @@ def coordinator_config(args: argparse.Namespace, configuration):
 
     roster = None if args.realtime else tuple(configuration.scenario.roster())
     return CoordinatorConfig(endpoint=args.endpoint, run_id=args.run_id, roster=roster,
-                             allow_hostname=args.docker)
+                             allow_remote=args.allow_remote)
 
 
 def command(args: argparse.Namespace) -> int:
     from signalfree.common.zenoh_config import check_endpoint
     from signalfree.coordinator.node import main
 
-    check_endpoint(args.endpoint, allow_hostname=args.docker)
+    check_endpoint(args.endpoint, allow_remote=args.allow_remote)
     configuration = load_configuration(args)
     if args.print_config:
         print_config(configuration)

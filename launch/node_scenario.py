@@ -25,12 +25,21 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
                         "each value came from), and exit")
 
 
+def add_endpoint_arguments(p: argparse.ArgumentParser) -> None:
+    """``--endpoint`` (the node's local router) and the one opt-in off loopback,
+    ``--allow-remote`` (``common/zenoh_config.check_endpoint``)."""
+    p.add_argument("--endpoint", required=True,
+                   help="the local router, tcp/127.0.0.1:<port>")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="the one opt-in for an --endpoint off 127.0.0.1 (another host's "
+                        "address or name, a docker service name); never needed on one "
+                        "machine")
+
+
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
-    """Endpoint, run id, ``--docker`` and :func:`add_config_arguments`."""
-    p.add_argument("--endpoint", required=True, help="router endpoint, tcp/127.0.0.1:<port>")
+    """Endpoint, run id, ``--allow-remote`` and :func:`add_config_arguments`."""
+    add_endpoint_arguments(p)
     p.add_argument("--run-id", required=True)
-    p.add_argument("--docker", action="store_true",
-                   help="docker-compose only: allow a service hostname in --endpoint")
     add_config_arguments(p)
 
 

@@ -271,7 +271,8 @@ class RecorderConfig:
     CAVs have ended, by their exit plan or the coordinator's ``vanished`` event (None: run until
     SIGTERM/SIGINT). ``timeout_s``: give up waiting for them after this long [s, wall] (None:
     never). ``flush_interval_s``: the log's ``LogWriter.flush_interval_s`` [s, wall].
-    ``allow_hostname`` is for docker-compose only (``tcp/router:7447``).
+    ``allow_remote``: the ``--allow-remote`` opt-in for an endpoint off 127.0.0.1
+    (docker-compose, other hosts; ``common/zenoh_config.check_endpoint``).
     """
 
     endpoint: str
@@ -284,12 +285,12 @@ class RecorderConfig:
     timeout_s: float | None = None
     flush_interval_s: float = 1.0
     overwrite: bool = False  # an existing ``out`` is a LogError unless this is set
-    allow_hostname: bool = False
+    allow_remote: bool = False
     max_log_duration_s: float | None = None  # [s of log time] split the log (LogSetWriter)
     max_log_size_mb: float | None = None  # [MB = 10^6 bytes] split the log
 
     def __post_init__(self) -> None:
-        check_endpoint(self.endpoint, allow_hostname=self.allow_hostname)
+        check_endpoint(self.endpoint, allow_remote=self.allow_remote)
         check_id("run id", self.run_id)
         object.__setattr__(self, "out", Path(self.out))
         if self.mode not in MODES:
@@ -341,7 +342,7 @@ def main(config: RecorderConfig) -> int:
     """Record one run. 0: stopped by a signal or every expected exit recorded; 1: timed out
     waiting for the expected exits (the log is still closed cleanly)."""
     keys = RunKeys(config.run_id)
-    bus_config = client_config(config.endpoint, allow_hostname=config.allow_hostname)
+    bus_config = client_config(config.endpoint, allow_remote=config.allow_remote)
     # The bus first: no router, no log file. Leaving the blocks closes the log before the bus.
     with ZenohBus.open(bus_config) as bus, \
             LogSetWriter(config.out, run_id=config.run_id,
@@ -384,7 +385,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None, *,
     signalfree.launch.recorder``, for tests and debugging); ``signalfree recorder`` instead
     builds them from its scenario and parameters (``launch/cmd_recorder.py``)."""
     p = parser or argparse.ArgumentParser(prog="signalfree-recorder", description=__doc__)
-    p.add_argument("--endpoint", required=True, help="router endpoint, tcp/127.0.0.1:<port>")
+    from signalfree.launch.node_scenario import add_endpoint_arguments
+
+    add_endpoint_arguments(p)  # --endpoint, --allow-remote
     p.add_argument("--run-id", required=True)
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--mode", choices=MODES, default="sim")
@@ -397,8 +400,6 @@ def build_parser(parser: argparse.ArgumentParser | None = None, *,
     p.add_argument("--timeout", type=float, default=None, dest="timeout_s")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     add_split_arguments(p)
-    p.add_argument("--docker", action="store_true",
-                   help="docker-compose only: allow a service hostname in --endpoint")
     return p
 
 
@@ -420,7 +421,7 @@ def config_from_args(args: argparse.Namespace, *, scenario: Mapping[str, str] | 
     return RecorderConfig(endpoint=args.endpoint, run_id=args.run_id, out=args.out,
                           mode=args.mode, scenario=scenario, params=params,
                           expected_exits=args.expected_exits, timeout_s=args.timeout_s,
-                          overwrite=args.overwrite, allow_hostname=args.docker,
+                          overwrite=args.overwrite, allow_remote=args.allow_remote,
                           **split_limits(args))
 
 

@@ -8,7 +8,11 @@ fleet) deterministically and writes one MCAP log. The pieces:
    before this process opens any Zenoh session. Every node is forked from it, so an agent is
    ready to solve within milliseconds of being started.
 2. This process opens the router (a Python Zenoh session in router mode on a free
-   ``tcp/127.0.0.1`` port, multicast scouting off) and a client session for progress.
+   ``tcp/127.0.0.1`` port, multicast scouting off) and a client session for progress. With
+   ``--routers N`` it opens N linked routers instead (``launch/mesh.py``: a star on loopback,
+   standing in for N hosts) and waits until every router sees every other one (liveliness
+   tokens and data probes; after 30 s: one line, exit code 3); the recorder, the coordinator
+   and this process use router 0, the agents the others, round-robin.
 3. The recorder, then the agents, then the coordinator are started (in real-time mode the
    coordinator before the agents); each waits for readiness through liveliness tokens, never
    a sleep (agents announce themselves only once the coordinator's token is there, so none of
@@ -38,6 +42,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from signalfree.launch.mesh import MESH_TIMEOUT_S
+
 log = logging.getLogger(__name__)
 
 RECORDER_END_TIMEOUT_S = 60.0  # [s wall] safety net for the recorder's own stop
@@ -65,6 +71,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
                    help="serve the run live to Foxglove on ws://127.0.0.1:PORT")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after [s wall]")
+    p.add_argument("--routers", type=int, default=1, metavar="N",
+                   help="N linked routers on loopback, standing in for N hosts (1..8, "
+                        "default 1): coordinator and recorder on the first, the agents "
+                        "round-robin on the others (launch/mesh.py)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -87,6 +97,8 @@ class RunConfig:
     kill_recorder_at_plans: int | None = None
     recorder_flush_interval_s: float = 1.0  # [s wall] RecorderConfig.flush_interval_s
     measure_relay: bool = False  # benchmarks: receipt time of every plan and of its relays
+    routers: int = 1  # linked routers on loopback (launch/mesh.py), 1..8
+    mesh_timeout_s: float = MESH_TIMEOUT_S  # [s wall] wait for the mesh, then exit code 3
     sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
     max_log_duration_s: float | None = None  # [s of log time] RecorderConfig's, splits the log
     max_log_size_mb: float | None = None  # [MB] RecorderConfig's
@@ -116,10 +128,12 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     from signalfree.launch.recorder import split_limits
 
     price(args.price)  # an unknown period is a ConfigError now, not after the run
+    from signalfree.launch.mesh import check_router_count
+
     return RunConfig(configuration.scenario, configuration.params, out, run_id, args.realtime,
                      args.price, args.timeout, not args.no_progress and not args.json,
                      args.foxglove, args.overwrite, sources=dict(configuration.sources),
-                     **split_limits(args))
+                     routers=check_router_count(args.routers), **split_limits(args))
 
 
 def print_config(config: RunConfig) -> None:
@@ -134,7 +148,26 @@ def print_config(config: RunConfig) -> None:
         "sources": config.sources,
         "zenoh": {"router": json.loads(config_text(router_config_dict(7447))),
                   "client": json.loads(config_text(client_config_dict("tcp/127.0.0.1:7447")))},
+        "mesh": _mesh_description(config),
     }, indent=2))
+
+
+def _mesh_description(config: RunConfig) -> dict:
+    """``--print-config``'s view of the mesh (launch/mesh.py), with example ports from 7447:
+    each router's Zenoh config and the nodes that connect to it."""
+    from signalfree.common.zenoh_config import config_text, endpoint_for, router_config_dict
+    from signalfree.launch.mesh import agent_router
+
+    n = config.routers
+    vids = [v.vid for v in config.scenario.vehicles]
+    routers = []
+    for i in range(n):
+        connect = [endpoint_for(7447)] if i else []
+        routers.append({
+            "config": json.loads(config_text(router_config_dict(7447 + i, connect=connect))),
+            "nodes": (["launcher", "recorder", "coordinator"] if i == 0 else [])
+            + [vid for j, vid in enumerate(vids) if agent_router(j, n) == i]})
+    return {"topology": "star", "routers": routers}
 
 
 def command(args: argparse.Namespace) -> int:
@@ -264,7 +297,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
     from signalfree.common.errors import SignalfreeError
     from signalfree.common.keys import RunKeys
-    from signalfree.common.zenoh_bus import ZenohBus, open_router
+    from signalfree.common.zenoh_bus import ZenohBus
     from signalfree.common.zenoh_config import client_config
     from signalfree.coordinator.node import CoordinatorConfig
     from signalfree.launch.analysis.prices import price
@@ -281,7 +314,10 @@ def main(config: RunConfig) -> tuple[dict, int]:
     watch = _Watch()
     progress = None
     code = 0
-    with open_router() as router, ZenohBus.open(client_config(router.endpoint)) as bus:
+    with _open_mesh(config, stats) as mesh, \
+            ZenohBus.open(client_config(mesh.hub.endpoint)) as bus:
+        router = mesh.hub  # the coordinator's, the recorder's and this process's router
+        agent_endpoints = _agent_endpoints(mesh, sc)
         bus.watch_liveliness(keys.everything(), watch.token, watch.gone)
         bus.subscribe(keys.all_plans(), watch.plan)
         if config.measure_relay:
@@ -327,7 +363,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
             # opening at once on two cores would only slow every one of them down
             for v in sc.vehicles:
                 spec = AgentSpec.of(sc, v.vid)
-                cfg = AgentConfig(router.endpoint, config.run_id, spec, params_dict,
+                cfg = AgentConfig(agent_endpoints[v.vid], config.run_id, spec, params_dict,
                                   config.realtime, epoch,
                                   crash_at_k=config.kill_after.get(v.vid))
                 p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{v.vid}")
@@ -393,6 +429,23 @@ def main(config: RunConfig) -> tuple[dict, int]:
         elif stats.get("agent_exitcodes") and not config.kill_after:
             code = 3
     return summary, code
+
+
+def _open_mesh(config: RunConfig, stats: dict):
+    """The run's routers (``launch/mesh.py``), open and connected: one, or ``config.routers``
+    linked on loopback. Raises MeshError (exit code 3) if they do not connect in time."""
+    from signalfree.launch.mesh import open_mesh
+
+    mesh = open_mesh(config.routers, config.run_id, timeout_s=config.mesh_timeout_s)
+    stats["routers"] = mesh.endpoints
+    stats["mesh_ready_s"] = mesh.ready_s
+    return mesh
+
+
+def _agent_endpoints(mesh, scenario) -> dict[str, str]:
+    """{vid: the endpoint of the router its agent connects to}: round-robin in scenario
+    order over the routers other than the hub (``mesh.agent_router``)."""
+    return {v.vid: mesh.agent_endpoint(i) for i, v in enumerate(scenario.vehicles)}
 
 
 def summarise_log(path: Path, price_point) -> dict:

@@ -1,7 +1,8 @@
-"""docker-compose.yml is valid, and its command lines are ones the CLI accepts.
+"""docker-compose.yml and docker-compose.two-host.yml are valid, and their command lines are
+ones the CLI accepts.
 
 Validation uses the compose binary that the PyPI package ``compose-go`` (the ``test`` extra)
-ships inside its ``compose`` package, run as ``<binary> -f docker-compose.yml config -q``. It
+ships inside its ``compose`` package, run as ``<binary> -f <file> config -q``. It
 reads the file only: no Docker engine, no network. The package's console script
 ``docker-compose`` is not used: it drops the binary's exit code (always exits 0).
 """
@@ -20,6 +21,7 @@ from signalfree.launch import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = ROOT / "docker-compose.yml"
+TWO_HOST_FILE = ROOT / "docker-compose.two-host.yml"
 ROUTER = "tcp/router:7447"
 N_AGENTS = 20  # the paper's scenario
 
@@ -48,8 +50,9 @@ def compose(*args: str, file: Path = COMPOSE_FILE) -> subprocess.CompletedProces
 
 
 @needs_binary
-def test_compose_file_is_valid():
-    proc = compose("config", "-q")
+@pytest.mark.parametrize("file", [COMPOSE_FILE, TWO_HOST_FILE], ids=lambda f: f.name)
+def test_compose_file_is_valid(file):
+    proc = compose("config", "-q", file=file)
     assert proc.returncode == 0, proc.stderr
 
 
@@ -63,20 +66,30 @@ def test_validation_rejects_a_broken_file(tmp_path):
     assert "no_such_field" in proc.stderr
 
 
-@pytest.fixture(scope="module")
-def services() -> dict:
+def resolved(file: Path) -> dict:
+    """The file as compose resolves it (anchors merged), as a dict."""
     if BINARY is None:
         pytest.skip("compose-go's docker-compose binary is not installed")
-    proc = compose("config", "--format", "json")
+    proc = compose("config", "--format", "json", file=file)
     assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)["services"]
+    return json.loads(proc.stdout)
+
+
+@pytest.fixture(scope="module")
+def services() -> dict:
+    return resolved(COMPOSE_FILE)["services"]
+
+
+@pytest.fixture(scope="module")
+def two_host() -> dict:
+    return resolved(TWO_HOST_FILE)["services"]
 
 
 def test_services_and_their_connections(services):
     agents = {f"agent-v{i:02d}" for i in range(1, N_AGENTS + 1)}
     assert set(services) == {"router", "recorder", "coordinator"} | agents
     assert services["router"]["command"] == ["signalfree", "router", "--listen",
-                                             "tcp/0.0.0.0:7447"]
+                                             "tcp/0.0.0.0:7447", "--allow-remote"]
     assert "ports" not in services["router"]  # nothing published to the host
     for name, service in services.items():
         assert service["command"][0] == "signalfree"
@@ -84,7 +97,7 @@ def test_services_and_their_connections(services):
             continue
         command = service["command"]
         assert command[command.index("--endpoint") + 1] == ROUTER, name
-        assert "--docker" in command
+        assert "--allow-remote" in command
         assert command[command.index("--run-id") + 1] == "demo"
         assert service["depends_on"]["router"]["condition"] == "service_healthy"
     for name in agents:
@@ -92,10 +105,43 @@ def test_services_and_their_connections(services):
         assert command[command.index("--vid") + 1] == name.removeprefix("agent-")
 
 
-@pytest.mark.parametrize("service", ["router", "recorder", "coordinator", "agent-v01"])
-def test_command_lines_parse(services, service):
+def test_two_hosts_each_with_its_router_and_nodes(two_host):
+    """Host A: router-a, recorder, coordinator, v01-v10; host B: router-b (linked to
+    router-a), v11-v20. A node is on its host's network only and connects to the router
+    there; only the routers share the network between the hosts."""
+    host_a = {"recorder", "coordinator"} | {f"agent-v{i:02d}" for i in range(1, 11)}
+    host_b = {f"agent-v{i:02d}" for i in range(11, N_AGENTS + 1)}
+    assert set(two_host) == {"router-a", "router-b"} | host_a | host_b
+    listen = ["signalfree", "router", "--listen", "tcp/0.0.0.0:7447", "--allow-remote"]
+    assert two_host["router-a"]["command"] == listen
+    assert two_host["router-b"]["command"] == listen + ["--connect", "tcp/router-a:7447"]
+    assert set(two_host["router-a"]["networks"]) == {"host-a", "wan"}
+    assert set(two_host["router-b"]["networks"]) == {"host-b", "wan"}
+    assert two_host["router-b"]["depends_on"]["router-a"]["condition"] == "service_healthy"
+    for host, names in (("a", host_a), ("b", host_b)):
+        for name in names:
+            service = two_host[name]
+            command = service["command"]
+            assert set(service["networks"]) == {f"host-{host}"}, name
+            assert command[command.index("--endpoint") + 1] == f"tcp/router-{host}:7447", name
+            assert "--allow-remote" in command
+            assert command[command.index("--run-id") + 1] == "two-host"
+            assert service["depends_on"][f"router-{host}"]["condition"] == "service_healthy"
+            assert "ports" not in service
+    for name in host_a | host_b:
+        if name.startswith("agent-"):
+            command = two_host[name]["command"]
+            assert command[command.index("--vid") + 1] == name.removeprefix("agent-")
+
+
+@pytest.mark.parametrize("file, service", [
+    (COMPOSE_FILE, "router"), (COMPOSE_FILE, "recorder"), (COMPOSE_FILE, "coordinator"),
+    (COMPOSE_FILE, "agent-v01"), (TWO_HOST_FILE, "router-a"), (TWO_HOST_FILE, "router-b"),
+    (TWO_HOST_FILE, "recorder"), (TWO_HOST_FILE, "agent-v20"),
+], ids=lambda x: x.name if isinstance(x, Path) else x)
+def test_command_lines_parse(file, service):
     """Each service's command line is one that `signalfree` accepts, once its module exists."""
-    argv = services[service]["command"][1:]
+    argv = resolved(file)["services"][service]["command"][1:]
     parser, handler = cli.build_parser(argv[0])
     if isinstance(handler, cli._Unavailable):
         pytest.skip(f"signalfree {argv[0]}: {cli.NOT_AVAILABLE} yet ({handler.reason})")

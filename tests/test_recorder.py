@@ -206,7 +206,7 @@ def test_recorder_config_validation(tmp_path: Path, kwargs) -> None:
     with pytest.raises(ConfigError):
         RecorderConfig(**{**base, **kwargs})
     RecorderConfig(**base)  # the base is fine
-    RecorderConfig(**{**base, "endpoint": "tcp/router:7447", "allow_hostname": True})
+    RecorderConfig(**{**base, "endpoint": "tcp/router:7447", "allow_remote": True})
 
 
 # -- the process ---------------------------------------------------------------------------

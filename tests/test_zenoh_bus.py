@@ -133,24 +133,64 @@ def test_non_loopback_endpoints_are_config_errors(endpoint: str) -> None:
         client_config_dict(endpoint)
 
 
-def test_docker_flags_allow_only_what_they_name() -> None:
-    assert check_endpoint("tcp/router:7447", allow_hostname=True) == "tcp/router:7447"
-    assert client_config_dict("tcp/router:7447", allow_hostname=True)["connect"]["endpoints"] \
-        == ["tcp/router:7447"]
-    with pytest.raises(ConfigError):
-        check_endpoint("tcp/0.0.0.0:7447", allow_hostname=True)
-    with pytest.raises(ConfigError):
-        check_endpoint("tcp/192.168.1.2:7447", allow_hostname=True)
-    with pytest.raises(ConfigError):
-        check_endpoint("tcp/router:7447", allow_any_interface=True)
-    listen = router_config_dict(listen="tcp/0.0.0.0:7447", allow_any_interface=True)
+def test_the_remote_opt_in_allows_only_what_it_names() -> None:
+    # other hosts' addresses and names, for connecting; 0.0.0.0 only as a listen endpoint
+    for endpoint in ("tcp/router:7447", "tcp/router-a.example:7447", "tcp/192.168.1.2:7447"):
+        assert check_endpoint(endpoint, allow_remote=True) == endpoint
+        assert client_config_dict(endpoint, allow_remote=True)["connect"]["endpoints"] \
+            == [endpoint]
+        assert router_config_dict(7447, connect=[endpoint], allow_remote=True)[
+            "connect"]["endpoints"] == [endpoint]
+    with pytest.raises(ConfigError, match="listen address"):
+        check_endpoint("tcp/0.0.0.0:7447", allow_remote=True)
+    with pytest.raises(ConfigError, match="listen address"):
+        router_config_dict(7447, connect=["tcp/0.0.0.0:7448"], allow_remote=True)
+    for never in ("tcp/224.0.0.224:7447", "tcp/255.255.255.255:7447", "udp/10.0.0.1:7447",
+                  "tcp/[::1]:7447", "tcp/localhost:7447", "tcp/10.0.0.1:7447#iface=eth0",
+                  "tcp/10.0.0.300:7447", "tcp/-x:7447"):
+        with pytest.raises(ConfigError):
+            check_endpoint(never, allow_remote=True)
+    listen = router_config_dict(listen="tcp/0.0.0.0:7447", allow_remote=True)
     assert listen["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"]
-    with pytest.raises(ConfigError):
+    assert router_config_dict(listen="tcp/127.0.0.1:7447")["listen"]["endpoints"] \
+        == ["tcp/127.0.0.1:7447"]  # a loopback listen endpoint needs no opt-in
+    with pytest.raises(ConfigError, match="--allow-remote"):
         router_config_dict(listen="tcp/0.0.0.0:7447")
     with pytest.raises(ConfigError):
         router_config_dict(7447, listen="tcp/127.0.0.1:7447")
     with pytest.raises(ConfigError):
         client_config_dict(endpoint_for(7447), mode="router")
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/10.0.0.1:7447", "tcp/router:7447"])
+def test_a_remote_endpoint_without_the_opt_in_names_the_flag(endpoint: str) -> None:
+    with pytest.raises(ConfigError, match="--allow-remote") as info:
+        router_config_dict(7447, connect=[endpoint])
+    assert "\n" not in str(info.value)
+
+
+def test_router_links_default_to_none_and_are_retried_for_ever() -> None:
+    alone = router_config_dict(7447)["connect"]
+    assert alone["endpoints"] == []
+    linked = router_config_dict(7448, connect=[endpoint_for(7447), endpoint_for(7449)])
+    assert linked["connect"]["endpoints"] == ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7449"]
+    assert linked["connect"]["timeout_ms"] == -1  # never gives up
+    assert linked["connect"]["exit_on_failure"] is False
+    assert linked["listen"]["endpoints"] == ["tcp/127.0.0.1:7448"]
+    assert linked["scouting"]["multicast"]["enabled"] is False
+
+
+@pytest.mark.parametrize("connect, needle", [
+    (["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7447"], "twice"),
+    (["tcp/127.0.0.1:7448"], "its own"),
+    (["127.0.0.1:7447"], "does not parse"),
+    (["tcp/127.0.0.1:99999"], "port"),
+    ("tcp/127.0.0.1:7447", "list"),
+])
+def test_bad_connect_endpoints_are_one_line_config_errors(connect, needle) -> None:
+    with pytest.raises(ConfigError, match=needle) as info:
+        router_config_dict(7448, connect=connect)
+    assert "\n" not in str(info.value)
 
 
 # -- pub/sub -------------------------------------------------------------------------------

@@ -275,7 +275,7 @@ class AgentConfig:
     realtime: float | None = None  # speed-up over real time; None: deterministic sim time
     wall_epoch_s: float = 0.0  # real time (time.time()) at sim time 0, for real-time mode
     wait_timeout_s: float = 120.0  # [s wall] longest wait for a predecessor before giving up
-    allow_hostname: bool = False  # docker-compose only
+    allow_remote: bool = False  # the --allow-remote opt-in: an endpoint off 127.0.0.1
     # Fault injection (tests): SIGKILL this process right after its plan of step k is handed
     # to the bus, as a crash would; None: never. Whether that last plan leaves the process
     # before the kill is up to Zenoh's transmit queue.
@@ -300,7 +300,7 @@ def main(config: AgentConfig) -> int:
     keys = RunKeys(config.run_id)
     mpc = take_mpc(spec.vtype, params)
     with ZenohBus.open(client_config(config.endpoint,
-                                     allow_hostname=config.allow_hostname)) as bus:
+                                     allow_remote=config.allow_remote)) as bus:
         realtime = config.realtime is not None
         core = AgentCore(bus, keys, spec, params, realtime=realtime, mpc=mpc)
 

@@ -1,0 +1,187 @@
+# signalfree on two hosts, as docker-compose stands them in: a Zenoh router per host, linked
+# to each other, and on each host the nodes that connect to their local router. Host A runs
+# router-a, the recorder, the coordinator and the CAVs v01-v10; host B runs router-b and the
+# CAVs v11-v20 (the paper's scenario: 20 CAVs, 700 veh/h per lane, seed 1).
+#
+# Validated like docker-compose.yml, with the compose binary of the PyPI package compose-go
+# (`docker-compose -f docker-compose.two-host.yml config -q`, in .ci/run and
+# tests/test_compose.py); never run here: this machine has no Docker engine.
+#
+# Each host is its own network (host-a, host-b): a node there reaches only its own router, by
+# its service name. The two routers also sit on `wan`, the link between the hosts, and
+# router-b connects to router-a across it (--connect tcp/router-a:7447). Names and 0.0.0.0 are
+# off loopback, so every command carries the one opt-in, --allow-remote. No port is published
+# to the host; multicast scouting stays off as everywhere (common/zenoh_config.py). On real
+# machines the same commands run with real addresses: docs/deployment.md.
+#
+#   docker compose -f docker-compose.two-host.yml up --build --abort-on-container-exit \
+#       --exit-code-from recorder
+#
+# The recorder stops once all 20 exit plans are recorded; the log is ./logs/two-host.mcap.
+name: signalfree-two-host
+
+networks:
+  host-a: {}  # host A's own network
+  host-b: {}  # host B's own network
+  wan: {}     # between the hosts: the routers only
+
+x-node: &node
+  image: signalfree:0.1.0
+  build:
+    context: .
+    dockerfile: Dockerfile
+  init: true  # a real PID 1 forwards SIGTERM and reaps children
+  environment:
+    PYTHONUNBUFFERED: "1"
+
+x-router-healthcheck: &router-healthcheck
+  # loopback of the router's own container: it listens on every interface there
+  test: ["CMD", "python", "-c",
+         "import socket; socket.create_connection(('127.0.0.1', 7447), 1).close()"]
+  interval: 1s
+  timeout: 2s
+  retries: 30
+
+x-agent-a: &agent-a
+  <<: *node
+  networks: [host-a]
+  depends_on:
+    router-a:
+      condition: service_healthy
+    coordinator:
+      condition: service_started
+    recorder:
+      condition: service_started
+
+x-agent-b: &agent-b
+  <<: *node
+  networks: [host-b]
+  depends_on:
+    router-b:
+      condition: service_healthy
+
+services:
+  # -- host A ------------------------------------------------------------------------------
+  router-a:
+    <<: *node
+    command: ["signalfree", "router", "--listen", "tcp/0.0.0.0:7447", "--allow-remote"]
+    networks: [host-a, wan]
+    healthcheck: *router-healthcheck
+
+  recorder:
+    <<: *node
+    command: ["signalfree", "recorder", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--out", "/logs/two-host.mcap", "--expected-exits", "20"]
+    networks: [host-a]
+    volumes:
+      - ./logs:/logs
+    depends_on:
+      router-a:
+        condition: service_healthy
+
+  coordinator:
+    <<: *node
+    # roster: the admission times of the default scenario (the paper's)
+    command: ["signalfree", "coordinator", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host"]
+    networks: [host-a]
+    depends_on:
+      router-a:
+        condition: service_healthy
+
+  # One container per CAV; each takes its type, direction, v0 and admission time from the
+  # default scenario by its vid. v01-v10 on host A:
+  agent-v01:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v01"]
+  agent-v02:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v02"]
+  agent-v03:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v03"]
+  agent-v04:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v04"]
+  agent-v05:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v05"]
+  agent-v06:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v06"]
+  agent-v07:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v07"]
+  agent-v08:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v08"]
+  agent-v09:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v09"]
+  agent-v10:
+    <<: *agent-a
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v10"]
+
+  # -- host B ------------------------------------------------------------------------------
+  router-b:
+    <<: *node
+    # linked to host A's router across `wan`; Zenoh retries until router-a answers
+    command: ["signalfree", "router", "--listen", "tcp/0.0.0.0:7447", "--allow-remote",
+              "--connect", "tcp/router-a:7447"]
+    networks: [host-b, wan]
+    healthcheck: *router-healthcheck
+    depends_on:
+      router-a:
+        condition: service_healthy
+
+  # v11-v20 on host B:
+  agent-v11:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v11"]
+  agent-v12:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v12"]
+  agent-v13:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v13"]
+  agent-v14:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v14"]
+  agent-v15:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v15"]
+  agent-v16:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v16"]
+  agent-v17:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v17"]
+  agent-v18:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v18"]
+  agent-v19:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v19"]
+  agent-v20:
+    <<: *agent-b
+    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v20"]

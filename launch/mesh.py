@@ -1,0 +1,173 @@
+"""A mesh of linked Zenoh routers on loopback, standing in for N hosts (``run --routers N``).
+
+``signalfree run --routers N`` opens N routers in the launcher, each on its own free
+``tcp/127.0.0.1`` port, linked as a **star**: router 0, the hub, listens; routers 1..N-1 each
+connect to it (``common/zenoh_config.router_config_dict(connect=...)``). The hub carries the
+coordinator, the recorder and the launcher's own session; the agents go round-robin over
+routers 1..N-1 (all on router 0 when N = 1), as if each of those routers were a host full of
+vehicles.
+
+Why a star and not a chain: every plan goes from an agent to the coordinator and the
+recorder, and every relay comes back, so the hub is on every path anyway. In a star that is
+at most agent -> its router -> hub -> coordinator (and back), whatever N; a chain would add a
+hop per router and make the far end's latency grow with N. It is also the shape of a real
+deployment: one site with the coordinator and the recorder, vehicle hosts linked to it
+(``docs/deployment.md``).
+
+Readiness is an event, never a sleep: every router declares a liveliness token
+(``RunKeys.mesh_router``) on its own session and watches everyone's; the mesh is
+connected once every router has seen every other router's token, i.e. declarations travel
+every path of the mesh in both directions. :func:`open_mesh` returns only then, or raises
+:class:`MeshError` (exit code 3) after ``timeout_s`` (30 s by default) with the routers it
+was still waiting for, having closed every router.
+
+Use::
+
+    with open_mesh(3, "r1a2b3") as mesh:          # returns once connected
+        mesh.hub.endpoint                         # coordinator, recorder, the launcher
+        mesh.agent_endpoint(i)                    # the router of the i-th agent
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+from signalfree.common.errors import ConfigError, SignalfreeError
+from signalfree.common.keys import RunKeys
+
+MAX_ROUTERS = 8
+MESH_TIMEOUT_S = 30.0  # [s wall] how long run waits for the mesh before giving up (exit 3)
+
+
+class MeshError(SignalfreeError):
+    """The routers of a mesh did not all reach each other in time."""
+
+
+def check_router_count(n: object) -> int:
+    """``n`` if it is an integer in 1..MAX_ROUTERS, else ConfigError (``--routers``)."""
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_ROUTERS:
+        raise ConfigError(f"--routers must be an integer in 1..{MAX_ROUTERS}, got {n!r}")
+    return n
+
+
+def agent_router(i: int, n_routers: int) -> int:
+    """The router of the ``i``-th agent (0-based, scenario order): round-robin over the
+    routers other than the hub, or the hub itself when it is the only one."""
+    check_router_count(n_routers)
+    return 0 if n_routers == 1 else 1 + i % (n_routers - 1)
+
+
+class _Sightings:
+    """Which router has seen which routers' tokens (a Condition to wait on)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.cond = threading.Condition()
+        self.seen: list[set[str]] = [set() for _ in range(n)]
+
+    def handlers(self, i: int) -> tuple[Callable[[str], None], Callable[[str], None]]:
+        def alive(key: str) -> None:
+            with self.cond:
+                self.seen[i].add(key)
+                self.cond.notify_all()
+
+        def gone(key: str) -> None:
+            with self.cond:
+                self.seen[i].discard(key)
+                self.cond.notify_all()
+
+        return alive, gone
+
+    def missing(self, keys: RunKeys) -> dict[int, list[int]]:
+        """{router: [routers whose token it has not seen]} (call under ``cond``)."""
+        out = {}
+        for i in range(self.n):
+            absent = [j for j in range(self.n)
+                      if j != i and keys.mesh_router(j) not in self.seen[i]]
+            if absent:
+                out[i] = absent
+        return out
+
+
+class Mesh:
+    """N open routers on loopback, router 0 the hub. Close it (or use ``with``)."""
+
+    def __init__(self, routers: list) -> None:
+        self.routers = routers  # common.zenoh_bus.RouterSession, router 0 first
+        self.ready_s: float | None = None  # [s wall] from the first open to connected
+
+    @property
+    def hub(self):
+        return self.routers[0]
+
+    @property
+    def endpoints(self) -> list[str]:
+        return [r.endpoint for r in self.routers]
+
+    def agent_endpoint(self, i: int) -> str:
+        """The endpoint of the ``i``-th agent's router (:func:`agent_router`)."""
+        return self.routers[agent_router(i, len(self.routers))].endpoint
+
+    def close(self) -> None:
+        for router in reversed(self.routers):  # the spokes first: the hub sees them go
+            router.close()
+
+    def __enter__(self) -> Mesh:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_mesh(n_routers: int, run_id: str, *, timeout_s: float = MESH_TIMEOUT_S,
+              link: bool = True) -> Mesh:
+    """Open ``n_routers`` routers on free loopback ports, linked as a star, and return once
+    every router sees every other one (see the module docstring).
+
+    ``link=False`` (tests only) opens them unlinked, a mesh that never connects. Raises
+    ConfigError for a bad count, MeshError when not connected within ``timeout_s``.
+    """
+    from signalfree.common.zenoh_bus import open_router
+
+    check_router_count(n_routers)
+    keys = RunKeys(run_id)
+    if not timeout_s > 0:
+        raise ConfigError(f"mesh timeout must be > 0 s, got {timeout_s!r}")
+    t0 = time.perf_counter()
+    mesh = Mesh([])
+    try:
+        mesh.routers.append(open_router())
+        hub = [mesh.hub.endpoint] if link else []
+        for _ in range(1, n_routers):
+            mesh.routers.append(open_router(connect=hub))
+        _wait_connected(mesh, keys, timeout_s)
+    except BaseException:
+        mesh.close()
+        raise
+    mesh.ready_s = time.perf_counter() - t0
+    return mesh
+
+
+def _wait_connected(mesh: Mesh, keys: RunKeys, timeout_s: float) -> None:
+    n = len(mesh.routers)
+    if n == 1:
+        return
+    sightings = _Sightings(n)
+    watches = []
+    for i, router in enumerate(mesh.routers):
+        watches.append(router.bus.watch_liveliness(keys.mesh_routers(),
+                                                   *sightings.handlers(i)))
+    for i, router in enumerate(mesh.routers):  # the tokens live as long as the routers
+        router.bus.liveliness_token(keys.mesh_router(i))
+    with sightings.cond:
+        connected = sightings.cond.wait_for(lambda: not sightings.missing(keys),
+                                            timeout=timeout_s)
+        missing = sightings.missing(keys)
+    for watch in watches:  # readiness only: no callbacks for the rest of the run
+        watch.undeclare()
+    if not connected:
+        where = "; ".join(f"router {i} ({mesh.routers[i].endpoint}) does not see router(s) "
+                          f"{', '.join(map(str, js))}" for i, js in missing.items())
+        raise MeshError(f"the router mesh did not connect within {timeout_s:g} s: {where}")
