@@ -18,7 +18,7 @@ Readiness is an event, never a sleep: every router declares a liveliness token
 (``RunKeys.mesh_router``) on its own session and watches everyone's; the mesh is
 connected once every router has seen every other router's token, i.e. declarations travel
 every path of the mesh in both directions. :func:`open_mesh` returns only then, or raises
-:class:`MeshError` (exit code 3) after ``timeout_s`` (30 s by default) with the routers it
+:class:`~signalfree.common.errors.MeshError` (exit code 3) after ``timeout_s`` (30 s by default) with the routers it
 was still waiting for, having closed every router.
 
 Use::
@@ -34,15 +34,11 @@ import threading
 import time
 from collections.abc import Callable
 
-from signalfree.common.errors import ConfigError, SignalfreeError
+from signalfree.common.errors import ConfigError, MeshError
 from signalfree.common.keys import RunKeys
 
 MAX_ROUTERS = 8
 MESH_TIMEOUT_S = 30.0  # [s wall] how long run waits for the mesh before giving up (exit 3)
-
-
-class MeshError(SignalfreeError):
-    """The routers of a mesh did not all reach each other in time."""
 
 
 def check_router_count(n: object) -> int:

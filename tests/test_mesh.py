@@ -16,12 +16,12 @@ import threading
 
 import pytest
 
-from signalfree.common.errors import ConfigError
+from signalfree.common.errors import ConfigError, MeshError
 from signalfree.common.keys import RunKeys
 from signalfree.common.zenoh_bus import ZenohBus, open_router
 from signalfree.common.zenoh_config import client_config, endpoint_for, free_port
 from signalfree.launch import cli, mesh
-from signalfree.launch.mesh import MeshError, agent_router, check_router_count, open_mesh
+from signalfree.launch.mesh import agent_router, check_router_count, open_mesh
 
 KEYS = RunKeys("rmesh")
 TIMEOUT_S = 30.0  # a safety net on waits for events, never a trigger
