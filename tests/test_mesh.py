@@ -120,6 +120,26 @@ def test_bad_router_endpoints_exit_2_with_one_line(capsys, argv, needle) -> None
     assert needle in err and err.startswith("ConfigError:") and "\n" not in err
 
 
+NODE_ARGV = {
+    "agent": ["--run-id", "r1", "--vid", "v01"],
+    "coordinator": ["--run-id", "r1"],
+    "recorder": ["--run-id", "r1", "--out", "unused.mcap"],
+}
+
+
+@pytest.mark.parametrize("node", sorted(NODE_ARGV))
+def test_nodes_reach_off_loopback_only_with_the_opt_in(capsys, node) -> None:
+    remote = ["--endpoint", "tcp/hub.example:7447", *NODE_ARGV[node], "--print-config"]
+    assert cli.main([node, *remote]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--allow-remote" in err and "\n" not in err
+    assert cli.main([node, *remote, "--allow-remote"]) == 0  # only prints: nothing connects
+    capsys.readouterr()
+    assert cli.main([node, "--endpoint", "tcp/127.0.0.1:7447:1", *NODE_ARGV[node],
+                     "--print-config", "--allow-remote"]) == 2
+    assert "does not parse" in capsys.readouterr().err
+
+
 class Lines:
     """Every output line of a subprocess (stdout and stderr merged), waited on by content."""
 
