@@ -86,6 +86,13 @@ class RunKeys:
     def mesh_routers(self) -> str:
         return f"{self.prefix}/mesh/router/*"
 
+    def mesh_probe(self, index: int) -> str:
+        """A data probe published by the run's router number ``index``."""
+        return self.mesh_router(index).replace("/mesh/router/", "/mesh/probe/")
+
+    def mesh_probes(self) -> str:
+        return f"{self.prefix}/mesh/probe/*"
+
     # wildcards
     def all_announces(self) -> str:
         return f"{self.prefix}/cav/*/announce"

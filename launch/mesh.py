@@ -15,9 +15,13 @@ deployment: one site with the coordinator and the recorder, vehicle hosts linked
 (``docs/deployment.md``).
 
 Readiness is an event, never a sleep: every router declares a liveliness token
-(``RunKeys.mesh_router``) on its own session and watches everyone's; the mesh is
-connected once every router has seen every other router's token, i.e. declarations travel
-every path of the mesh in both directions. :func:`open_mesh` returns only then, or raises
+(``RunKeys.mesh_router``) on its own session and watches everyone's, then publishes a data
+probe (``RunKeys.mesh_probe``) that every other router subscribes to; the mesh is connected
+once every router has seen every other router's token *and* received its probe, i.e.
+declarations and messages travel every path of the mesh in both directions. (A probe is
+re-sent every 20 ms until all have arrived: Zenoh can drop a message sent in the first
+moments of a new link, before its routers have settled their routes, even after a token has
+crossed; the tests saw it.) :func:`open_mesh` returns only then, or raises
 :class:`~signalfree.common.errors.MeshError` (exit code 3) after ``timeout_s`` (30 s by default) with the routers it
 was still waiting for, having closed every router.
 
@@ -39,6 +43,7 @@ from signalfree.common.keys import RunKeys
 
 MAX_ROUTERS = 8
 MESH_TIMEOUT_S = 30.0  # [s wall] how long run waits for the mesh before giving up (exit 3)
+PROBE_PERIOD_S = 0.02  # [s wall] re-send of the data probes until each has been received
 
 
 def check_router_count(n: object) -> int:
@@ -56,35 +61,35 @@ def agent_router(i: int, n_routers: int) -> int:
 
 
 class _Sightings:
-    """Which router has seen which routers' tokens (a Condition to wait on)."""
+    """Which router has seen which other routers (by their index), a Condition to wait on."""
 
     def __init__(self, n: int) -> None:
         self.n = n
         self.cond = threading.Condition()
-        self.seen: list[set[str]] = [set() for _ in range(n)]
+        self.seen: list[set[int]] = [set() for _ in range(n)]
 
-    def handlers(self, i: int) -> tuple[Callable[[str], None], Callable[[str], None]]:
-        def alive(key: str) -> None:
-            with self.cond:
-                self.seen[i].add(key)
-                self.cond.notify_all()
+    def saw(self, i: int, j: int) -> None:
+        with self.cond:
+            self.seen[i].add(j)
+            self.cond.notify_all()
 
-        def gone(key: str) -> None:
-            with self.cond:
-                self.seen[i].discard(key)
-                self.cond.notify_all()
+    def lost(self, i: int, j: int) -> None:
+        with self.cond:
+            self.seen[i].discard(j)
+            self.cond.notify_all()
 
-        return alive, gone
-
-    def missing(self, keys: RunKeys) -> dict[int, list[int]]:
-        """{router: [routers whose token it has not seen]} (call under ``cond``)."""
+    def missing(self) -> dict[int, list[int]]:
+        """{router: [other routers it has not seen]} (call under ``cond``)."""
         out = {}
         for i in range(self.n):
-            absent = [j for j in range(self.n)
-                      if j != i and keys.mesh_router(j) not in self.seen[i]]
+            absent = [j for j in range(self.n) if j != i and j not in self.seen[i]]
             if absent:
                 out[i] = absent
         return out
+
+
+def _index_of(key: str) -> int:
+    return int(key.rsplit("/", 1)[1])
 
 
 class Mesh:
@@ -147,23 +152,55 @@ def open_mesh(n_routers: int, run_id: str, *, timeout_s: float = MESH_TIMEOUT_S,
 
 
 def _wait_connected(mesh: Mesh, keys: RunKeys, timeout_s: float) -> None:
+    """Return once every router has seen every other one, first by its liveliness token
+    (declarations cross the mesh), then by a data probe (messages are routed too); else
+    raise MeshError. The probes are re-sent every PROBE_PERIOD_S until all are answered: a
+    message sent in the first moments of a link can be dropped before Zenoh's routers have
+    settled their routes to each other, which a liveliness token does not show."""
     n = len(mesh.routers)
     if n == 1:
         return
-    sightings = _Sightings(n)
-    watches = []
+    deadline = time.monotonic() + timeout_s
+    tokens, probes = _Sightings(n), _Sightings(n)
+    handles = []
     for i, router in enumerate(mesh.routers):
-        watches.append(router.bus.watch_liveliness(keys.mesh_routers(),
-                                                   *sightings.handlers(i)))
+        handles.append(router.bus.watch_liveliness(
+            keys.mesh_routers(), lambda key, i=i: tokens.saw(i, _index_of(key)),
+            lambda key, i=i: tokens.lost(i, _index_of(key))))
+        handles.append(router.bus.subscribe(
+            keys.mesh_probes(), lambda key, _payload, i=i: probes.saw(i, _index_of(key))))
     for i, router in enumerate(mesh.routers):  # the tokens live as long as the routers
         router.bus.liveliness_token(keys.mesh_router(i))
-    with sightings.cond:
-        connected = sightings.cond.wait_for(lambda: not sightings.missing(keys),
-                                            timeout=timeout_s)
-        missing = sightings.missing(keys)
-    for watch in watches:  # readiness only: no callbacks for the rest of the run
-        watch.undeclare()
+    stage, sightings = "token", tokens
+    try:
+        with tokens.cond:
+            tokens.cond.wait_for(lambda: not tokens.missing(),
+                                 timeout=max(0.0, deadline - time.monotonic()))
+            connected = not tokens.missing()
+        if connected:
+            stage, sightings = "probe", probes
+            connected = _probe(mesh, keys, probes, deadline)
+        with sightings.cond:
+            missing = sightings.missing()
+    finally:
+        for handle in handles:  # readiness only: no callbacks for the rest of the run
+            handle.undeclare()
     if not connected:
-        where = "; ".join(f"router {i} ({mesh.routers[i].endpoint}) does not see router(s) "
-                          f"{', '.join(map(str, js))}" for i, js in missing.items())
+        where = "; ".join(f"router {i} ({mesh.routers[i].endpoint}) has no {stage} of "
+                          f"router(s) {', '.join(map(str, js))}" for i, js in missing.items())
         raise MeshError(f"the router mesh did not connect within {timeout_s:g} s: {where}")
+
+
+def _probe(mesh: Mesh, keys: RunKeys, probes: _Sightings, deadline: float) -> bool:
+    """Publish a probe from every router, again every PROBE_PERIOD_S, until every router has
+    received one from every other (True) or the deadline passed (False)."""
+    while True:
+        for i, router in enumerate(mesh.routers):
+            router.bus.publish(keys.mesh_probe(i), b"")
+        with probes.cond:
+            remaining = deadline - time.monotonic()
+            if probes.cond.wait_for(lambda: not probes.missing(),
+                                    timeout=max(0.0, min(PROBE_PERIOD_S, remaining))):
+                return True
+        if time.monotonic() >= deadline:
+            return False

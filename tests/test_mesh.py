@@ -54,6 +54,17 @@ def subscribed_across(sub_bus: ZenohBus, pub_bus: ZenohBus, key: str, inbox: Inb
     watch.undeclare()
 
 
+def resent_until_received(pub_bus: ZenohBus, key: str, inbox: Inbox) -> bool:
+    """Publish on ``key`` every 20 ms until ``inbox`` has something (True), or give up at the
+    safety timeout (False)."""
+    for _ in range(int(TIMEOUT_S / 0.02)):
+        pub_bus.publish(key, b"probe")
+        with inbox.cond:
+            if inbox.cond.wait_for(lambda: inbox.items, timeout=0.02):
+                return True
+    return False
+
+
 # -- layout ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("n", [0, 9, -1, 1.5, True, "3"])
 def test_router_count_is_1_to_8(n) -> None:
@@ -182,8 +193,9 @@ def test_router_retries_an_unreachable_peer_says_so_and_links_once_it_is_up() ->
                 inbox = Inbox()
                 subscribed_across(near_side, far_side, KEYS.event(), inbox,
                                   KEYS.alive("near"))
-                far_side.publish(KEYS.event(), b"linked")
-                assert inbox.wait(1)
+                # a fresh link may drop a message until Zenoh's routes settle (launch/mesh.py
+                # probes for the same reason): re-sent until one arrives
+                assert resent_until_received(far_side, KEYS.event(), inbox)
         os.killpg(proc.pid, signal.SIGTERM)
         assert proc.wait(TIMEOUT_S) == 0
     finally:
