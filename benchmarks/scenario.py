@@ -15,7 +15,8 @@ Measures, for the deterministic run of the default scenario (seed 1, 700 veh/h p
 With ``--routers N`` the run uses N linked routers on loopback (``run --routers``). With
 ``--compare-routers A B`` it instead measures the wall time of A-router against B-router runs
 in this one process, alternating (after one warm-up run that starts the fork server), and
-prints each run, the median of each and their ratio B/A, and whether every run's applied
+prints each run's wall and CPU time (every process, the launcher's routers included), the
+medians of each and their ratios B/A, and whether every run's applied
 states are bit-identical to the first one's (issue 13's target: 3 routers at most 20 %
 slower than one).
 
@@ -106,38 +107,53 @@ def compare_routers(n: int, seed: int, a: int, b: int, repeats: int) -> None:
     """Alternate ``a``- and ``b``-router runs (a b a b ..., after a warm-up); print the ratio."""
     from signalfree.common.params import Params
     from signalfree.common.scenario import generate
-    from signalfree.launch.run import RunConfig
+    from signalfree.launch.run import CPU_REPORT_ENV, RunConfig
     from signalfree.launch.run import main as run_main
 
     params = Params()
     sc = generate(n, 700, seed, "mixed", params.road, params.body)
     walls: dict[int, list[float]] = {a: [], b: []}
+    cpus: dict[int, list[float]] = {a: [], b: []}  # [s] all processes; the routers are threads
+    #                                                 of this one, so its CPU time counts them
     reference = None
     identical = True
     with tempfile.TemporaryDirectory() as tmp:
+        # the nodes are forked by the fork server, which keeps the environment it started with
+        reports = Path(tmp) / "cpu"
+        reports.mkdir()
+        os.environ[CPU_REPORT_ENV] = str(reports)
         order = [a] + [r for _ in range(repeats) for r in (a, b)]  # the first: warm-up
         for i, routers in enumerate(order):
             out = Path(tmp) / f"run{i}.mcap"
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), time.process_time()
             summary, code = run_main(RunConfig(sc, params, out, f"cmp{i}", progress=False,
                                                routers=routers))
             wall = time.perf_counter() - t0
+            cpu = time.process_time() - cpu0
+            for report in reports.glob("*.json"):  # this run's nodes; gone for the next one
+                cpu += json.loads(report.read_text())["cpu_s"]
+                report.unlink()
             states = applied_states(out)
             reference = states if reference is None else reference
             same = states == reference
             identical &= same
             label = "warm-up" if i == 0 else f"run {i}"
-            print(f"{label:8s} routers {routers}: wall {wall:6.2f} s, exit code {code}, "
+            print(f"{label:8s} routers {routers}: wall {wall:6.2f} s, CPU {cpu:6.2f} s, "
+                  f"exit code {code}, "
                   f"mesh ready {summary['_stats']['mesh_ready_s']:.2f} s, "
                   f"{'identical' if same else 'DIFFERENT'} applied states", flush=True)
             if i:
                 walls[routers].append(wall)
+                cpus[routers].append(cpu)
     med_a, med_b = float(np.median(walls[a])), float(np.median(walls[b]))
     pairs = [wb / wa for wa, wb in zip(walls[a], walls[b])]
     print(f"{n} CAVs, seed {seed}: median wall {a} router(s) {med_a:.2f} s, "
           f"{b} router(s) {med_b:.2f} s; ratio {b}/{a} = {med_b / med_a:.3f} "
           f"(per pair {', '.join(f'{r:.3f}' for r in pairs)}); applied states "
           f"{'bit-identical in every run' if identical else 'DIFFER between runs'}")
+    cpu_a, cpu_b = float(np.median(cpus[a])), float(np.median(cpus[b]))
+    print(f"median CPU time of all processes: {a} router(s) {cpu_a:.2f} s, {b} router(s) "
+          f"{cpu_b:.2f} s; ratio {b}/{a} = {cpu_b / cpu_a:.3f}")
 
 
 if __name__ == "__main__":
