@@ -7,7 +7,7 @@ Every error this project raises on purpose derives from :class:`SignalfreeError`
     ├── ConfigError (ValueError)        bad parameters, unknown keys, bad scenario or CLI input
     │   └── UnknownKeyError             a configuration key the target does not define
     ├── MessageError (ValueError)       a bus message that does not decode or has the wrong schema
-    ├── MeshError                       linked routers that did not all reach each other in time
+    ├── MeshError                       linked routers that did not reach each other in time
     └── LogError                        an MCAP log that cannot be used
         ├── NotALogError (ValueError)   not an MCAP file at all
         ├── SchemaVersionError          written by a newer schema than this software reads

@@ -22,8 +22,8 @@ declarations and messages travel every path of the mesh in both directions. (A p
 re-sent every 20 ms until all have arrived: Zenoh can drop a message sent in the first
 moments of a new link, before its routers have settled their routes, even after a token has
 crossed; the tests saw it.) :func:`open_mesh` returns only then, or raises
-:class:`~signalfree.common.errors.MeshError` (exit code 3) after ``timeout_s`` (30 s by default) with the routers it
-was still waiting for, having closed every router.
+:class:`~signalfree.common.errors.MeshError` (exit code 3) after ``timeout_s`` (30 s by
+default) naming what each router still lacked, having closed every router.
 
 Use::
 
@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
 
 from signalfree.common.errors import ConfigError, MeshError
 from signalfree.common.keys import RunKeys
