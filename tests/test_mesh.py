@@ -264,3 +264,13 @@ def test_results_are_bit_identical_whatever_the_number_of_routers(tmp_path) -> N
         results[routers] = applied(plans_of(out))
     assert len(results[1]) == 6
     assert results[1] == results[3]
+
+
+def test_mesh_keys_live_under_the_run() -> None:
+    assert KEYS.mesh_router(2) == "sf/rmesh/mesh/router/2"
+    assert KEYS.mesh_probe(2) == "sf/rmesh/mesh/probe/2"
+    assert KEYS.mesh_routers() == "sf/rmesh/mesh/router/*"
+    assert KEYS.mesh_probes() == "sf/rmesh/mesh/probe/*"
+    for bad in (-1, True, "1"):
+        with pytest.raises(ConfigError):
+            KEYS.mesh_router(bad)
