@@ -146,6 +146,33 @@ class AssignMessage(_Message):
 
 
 @dataclass(frozen=True)
+class ReassignMessage(_Message):
+    """Coordinator → agent: from sim time ``t`` on, the CAV's predecessors are these.
+
+    Sent when a crossing-order policy (``coordinator/ordering.py``) puts a later CAV ahead of
+    this one. The lane leader never changes (a lane keeps its order); ``order`` is the final
+    crossing order, the same as in the CAV's AssignMessage. In roster mode every reassignment
+    of a CAV is published before its AssignMessage, on the same key, so the agent knows its
+    whole schedule before its first step (docs/coordinator.md, "Crossing-order policies").
+    """
+
+    KIND: ClassVar[str] = "reassign"
+    vid: str
+    order: int  # final crossing order (1 = first to cross)
+    direction: str
+    t: float  # sim time from which these predecessors hold [s]
+    leader: str | None
+    lateral: str | None
+    opposite: str | None
+    policy: str  # the crossing-order policy that made the change
+
+    def __post_init__(self) -> None:
+        _validate_common(self.vid, self.direction)
+        if self.order < 1:
+            raise ValueError("order starts at 1")
+
+
+@dataclass(frozen=True)
 class PlanMessage(_Message):
     """Agent → everyone: the state at step ``k`` and the optimal state sequence from there."""
 
@@ -193,7 +220,8 @@ class EventMessage(_Message):
 
 
 MESSAGE_TYPES: dict[str, type[_Message]] = {
-    cls.KIND: cls for cls in (AnnounceMessage, AssignMessage, PlanMessage, EventMessage)}
+    cls.KIND: cls for cls in (AnnounceMessage, AssignMessage, ReassignMessage, PlanMessage,
+                             EventMessage)}
 for _cls in MESSAGE_TYPES.values():
     _cls.FIELDS = tuple(f.name for f in dataclasses.fields(_cls))
 

@@ -70,14 +70,19 @@ from signalfree.common.messages import (
     AssignMessage,
     EventMessage,
     PlanMessage,
+    ReassignMessage,
+)
+from signalfree.coordinator.ordering import (
+    OPPOSITE,
+    PERPENDICULAR,
+    Arrival,
+    CrossingOrder,
+    OrderPolicy,
 )
 from signalfree.common.vocabulary import DropReason, EventName
 
 log = logging.getLogger(__name__)
 
-OPPOSITE: dict[str, str] = {"N": "S", "S": "N", "E": "W", "W": "E"}
-PERPENDICULAR: dict[str, tuple[str, str]] = {
-    "N": ("E", "W"), "S": ("E", "W"), "E": ("N", "S"), "W": ("N", "S")}
 
 SOURCE = "coordinator"  # EventMessage.source of everything the coordinator reports
 
@@ -180,7 +185,15 @@ class ExchangeBook:
     """
 
     def __init__(self, roster: Sequence[tuple[str, float]] | None = None, *,
-                 roster_tol_s: float = 1e-6) -> None:
+                 roster_tol_s: float = 1e-6, policy: OrderPolicy | None = None) -> None:
+        policy = policy or OrderPolicy()
+        if policy.reorders and roster is None:
+            raise ConfigError(f"crossing-order policy {policy.name!r} reorders CAVs: it needs "
+                              "the deterministic (roster) mode")
+        self.policy = policy
+        # a reordering policy: the order book, and each CAV's reassignments
+        self._crossing = CrossingOrder(policy) if policy.reorders else None
+        self._changes: dict[str, tuple[ReassignMessage, ...]] = {}
         if not (roster_tol_s >= 0.0 and math.isfinite(roster_tol_s)):
             raise ConfigError(f"roster_tol_s must be a finite number >= 0, got {roster_tol_s!r}")
         self._tol = float(roster_tol_s)
@@ -296,9 +309,42 @@ class ExchangeBook:
                 continue
             if vid not in self._cavs:
                 break
-            out.append(self._assign(vid))
+            if self._crossing is None:
+                out.append(self._assign(vid))
+            else:
+                a = self._cavs[vid].announce
+                self._crossing.admit(Arrival(vid, a.direction, a.t, a.v))
             self._cursor += 1
+        if self._crossing is not None:
+            if self._cursor >= len(self._roster):
+                self._crossing.finish()
+            out.extend(self._assign_final(v) for v in self._crossing.take_frozen())
         return tuple(out)
+
+    def _assign_final(self, vid: str) -> AssignMessage:
+        """A reordering policy's CAV whose order is final: its assignment (its predecessors
+        at admission) and its reassignments (later predecessors, from when they hold)."""
+        cav = self._cavs[vid]
+        crossing = self._crossing
+        order = crossing.order_of(vid)  # type: ignore[union-attr]
+        sched = crossing.schedule(vid)  # type: ignore[union-attr]
+        d = cav.announce.direction
+        (h, q, p) = sched[0][1]
+        preds = Predecessors(h=h, q=q, p=p)
+        assign = AssignMessage(vid=vid, order=order, direction=d, t=cav.announce.t,
+                               leader=h, lateral=q, opposite=p)
+        self._changes[vid] = tuple(
+            ReassignMessage(vid=vid, order=order, direction=d, t=t, leader=hh, lateral=qq,
+                            opposite=pp, policy=self.policy.name)
+            for t, (hh, qq, pp) in sched[1:])
+        self._order.append(vid)
+        cav.assign = assign
+        cav.preds = preds
+        for x in self.sources(vid):
+            self._cavs[x].dependents.append(vid)
+        self._last[d] = vid
+        self._last_t = cav.announce.t
+        return assign
 
     def _assign(self, vid: str) -> AssignMessage:
         cav = self._cavs[vid]
@@ -337,6 +383,28 @@ class ExchangeBook:
         if cav is None or cav.preds is None:
             raise KeyError(vid)
         return cav.preds
+
+    def ordering_stats(self) -> dict:
+        """Reordering policy only: how many arrivals were reordered, and the CPU time of each
+        order decision [s]; empty under FIFO."""
+        if self._crossing is None:
+            return {}
+        return {"policy": self.policy.name, "reordered": self._crossing.reordered,
+                "decision_cpu_s": list(self._crossing.decision_cpu_s)}
+
+    def changes(self, vid: str) -> tuple[ReassignMessage, ...]:
+        """The reassignments of an assigned CAV, in time order (empty under FIFO)."""
+        return self._changes.get(vid, ())
+
+    def sources(self, vid: str) -> list[str]:
+        """Every CAV whose plans ``vid`` needs: its predecessors at admission (h, q, p), then
+        those of its reassignments, each once (KeyError if not assigned)."""
+        out = list(self.predecessors(vid))
+        for change in self._changes.get(vid, ()):
+            for x in (change.leader, change.lateral, change.opposite):
+                if x is not None and x not in out:
+                    out.append(x)
+        return out
 
     def dependents(self, vid: str) -> list[str]:
         """The CAVs that have ``vid`` as h, q or p, in crossing order (empty if unknown)."""

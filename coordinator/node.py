@@ -45,9 +45,16 @@ from signalfree.common.messages import (
     PlanMessage,
     decode_message,
 )
+from signalfree.common.params import RoadParams
 from signalfree.common.signals import SignalStop
 from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.coordinator.exchange import SOURCE, ExchangeBook
+from signalfree.coordinator.ordering import (
+    DEFAULT_ORDER,
+    ORDER_POLICIES,
+    OrderPolicy,
+    make_policy,
+)
 
 log = logging.getLogger(__name__)
 
@@ -119,13 +126,16 @@ class Coordinator:
     def __init__(self, bus: Bus, run_id: str | RunKeys,
                  roster: Sequence[tuple[str, float]] | None = None, *,
                  vanish_grace_s: float = 0.0, roster_tol_s: float = 1e-6,
-                 emit_drop_events: bool = True, timer: TimerFactory = thread_timer) -> None:
+                 emit_drop_events: bool = True, timer: TimerFactory = thread_timer,
+                 order: str | OrderPolicy = DEFAULT_ORDER,
+                 road: RoadParams | None = None) -> None:
         if not (isinstance(vanish_grace_s, (int, float)) and math.isfinite(vanish_grace_s)
                 and vanish_grace_s >= 0):
             raise ConfigError(f"vanish_grace_s must be a number >= 0, got {vanish_grace_s!r}")
         self._bus = bus
         self.keys = run_id if isinstance(run_id, RunKeys) else RunKeys(run_id)
-        self._book = ExchangeBook(roster, roster_tol_s=roster_tol_s)
+        policy = order if isinstance(order, OrderPolicy) else make_policy(order, road)
+        self._book = ExchangeBook(roster, roster_tol_s=roster_tol_s, policy=policy)
         self._grace = float(vanish_grace_s)
         self._emit_drops = emit_drop_events
         self._lock = threading.Lock()
@@ -195,6 +205,11 @@ class Coordinator:
         self.close()
 
     # -- what the lead can read ---------------------------------------------------------
+    def ordering_stats(self) -> dict:
+        """A reordering policy's figures (``ExchangeBook.ordering_stats``); {} under FIFO."""
+        with self._lock:
+            return self._book.ordering_stats()
+
     @property
     def counters(self) -> CoordinatorCounters:
         with self._lock:
@@ -363,12 +378,16 @@ class Coordinator:
 
     # -- under the lock: decisions to messages ------------------------------------------
     def _send_assign(self, assign: AssignMessage, *, replay: bool) -> None:
+        # a reordering policy's reassignments go first, so that the assignment (the last
+        # message on the key) tells the agent its schedule is complete
+        for change in self._book.changes(assign.vid):
+            self._publish(self.keys.assign(assign.vid), change.encode())
         self._publish(self.keys.assign(assign.vid), assign.encode())
         self._n["assigned"] += 1
         if replay:
             log.info("assigned %s: i=%d d=%s h=%s q=%s p=%s", assign.vid, assign.order,
                      assign.direction, assign.leader, assign.lateral, assign.opposite)
-            for pred in self._book.predecessors(assign.vid):
+            for pred in self._book.sources(assign.vid):
                 for payload in self._book.history(pred):
                     self._relay(assign.vid, payload)
 
@@ -435,8 +454,13 @@ class CoordinatorConfig:
     roster_tol_s: float = 1e-6  # [s] allowed |announced t - roster t|
     emit_drop_events: bool = True
     allow_hostname: bool = False  # docker-compose only: tcp/<service>:<port>
+    order: str = DEFAULT_ORDER  # crossing-order policy, one of ORDER_POLICIES
+    road: dict | None = None  # RoadParams as a dict (the policy's zone model); None: defaults
 
     def __post_init__(self) -> None:
+        if self.order not in ORDER_POLICIES:
+            raise ConfigError(f"unknown crossing-order policy {self.order!r}; choose one of "
+                              f"{', '.join(ORDER_POLICIES)}")
         if not isinstance(self.endpoint, str) or not self.endpoint:
             raise ConfigError(f"endpoint must be a non-empty string, got {self.endpoint!r}")
         check_id("run id", self.run_id)
@@ -485,7 +509,10 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
             with Coordinator(bus, config.run_id, config.roster,
                              vanish_grace_s=config.vanish_grace_s,
                              roster_tol_s=config.roster_tol_s,
-                             emit_drop_events=config.emit_drop_events) as coordinator:
+                             emit_drop_events=config.emit_drop_events,
+                             order=config.order,
+                             road=None if config.road is None else RoadParams(**config.road)
+                             ) as coordinator:
                 # a signal ends the wait at once; ``stop`` (a caller's thread) within 0.5 s
                 while not signals.wait(0.5) and not stop.is_set():
                     pass

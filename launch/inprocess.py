@@ -23,6 +23,7 @@ from signalfree.common.messages import PlanMessage, decode_message
 from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
 from signalfree.coordinator.node import Coordinator
+from signalfree.coordinator.ordering import DEFAULT_ORDER
 from signalfree.vehicle_agent.agent import AgentCore, AgentSpec
 from signalfree.vehicle_agent.mpc import LocalMpc
 
@@ -32,6 +33,7 @@ class InProcessResult:
     plans: dict[str, list[PlanMessage]] = field(default_factory=dict)
     coordinator: dict = field(default_factory=dict)
     agent_dropped: dict = field(default_factory=dict)
+    ordering: dict = field(default_factory=dict)  # Coordinator.ordering_stats()
 
 
 def agent_specs(scenario: Scenario) -> list[AgentSpec]:
@@ -40,7 +42,8 @@ def agent_specs(scenario: Scenario) -> list[AgentSpec]:
 
 def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
                   record_path: str | None = None, metadata: dict | None = None,
-                  progress=None) -> InProcessResult:
+                  progress=None, order: str = DEFAULT_ORDER) -> InProcessResult:
+    """Run ``scenario`` to the end; ``order``: the crossing-order policy (ORDER_POLICIES)."""
     keys = RunKeys(run_id)
     result = InProcessResult()
     mpcs: dict[str, LocalMpc] = {}
@@ -61,7 +64,8 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
                 writer.add_metadata(name, data)
             recorder = Recorder(bus, keys, writer, mode="sim")
             recorder.start()
-        coordinator = Coordinator(bus, keys, roster=scenario.roster())
+        coordinator = Coordinator(bus, keys, roster=scenario.roster(), order=order,
+                                  road=params.road)
         coordinator.start()
         agents = []
         for spec in agent_specs(scenario):
@@ -88,6 +92,7 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             agent.stop()
             result.agent_dropped[agent.spec.vid] = dict(agent.stats.dropped)
         result.coordinator = coordinator.counters.to_dict()
+        result.ordering = coordinator.ordering_stats()
         coordinator.close()
         if recorder is not None:
             recorder.stop()

@@ -57,6 +57,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_split_arguments(p)  # --max-log-duration, --max-log-size (checked by split_limits)
     p.add_argument("--realtime", type=float, metavar="X",
                    help="pace by the wall clock at X times real time (not deterministic)")
+    from signalfree.coordinator.ordering import DEFAULT_ORDER, ORDER_POLICIES
+
+    p.add_argument("--order", choices=ORDER_POLICIES, default=DEFAULT_ORDER,
+                   help="crossing-order policy of the coordinator (default: %(default)s, the "
+                        "paper's; docs/coordinator.md)")
     p.add_argument("--price", default="2022-10", help="price period for the costs")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--print-config", action="store_true",
@@ -90,6 +95,7 @@ class RunConfig:
     sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
     max_log_duration_s: float | None = None  # [s of log time] RecorderConfig's, splits the log
     max_log_size_mb: float | None = None  # [MB] RecorderConfig's
+    order: str = "fifo"  # crossing-order policy (coordinator/ordering.py, ORDER_POLICIES)
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:
@@ -116,10 +122,13 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     from signalfree.launch.recorder import split_limits
 
     price(args.price)  # an unknown period is a ConfigError now, not after the run
+    if args.order != "fifo" and args.realtime is not None:
+        raise ConfigError(f"--order {args.order} reorders CAVs: it needs the deterministic "
+                          "mode (no --realtime)")
     return RunConfig(configuration.scenario, configuration.params, out, run_id, args.realtime,
                      args.price, args.timeout, not args.no_progress and not args.json,
                      args.foxglove, args.overwrite, sources=dict(configuration.sources),
-                     **split_limits(args))
+                     order=args.order, **split_limits(args))
 
 
 def print_config(config: RunConfig) -> None:
@@ -129,6 +138,7 @@ def print_config(config: RunConfig) -> None:
         "run_id": config.run_id, "out": str(config.out),
         "mode": "realtime" if config.realtime else "deterministic",
         "realtime": config.realtime,
+        "order": config.order,
         "scenario": config.scenario.to_dict(),
         "params": config.params.to_dict(),
         "sources": config.sources,
@@ -293,7 +303,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
             rec_cfg = RecorderConfig(
                 endpoint=router.endpoint, run_id=config.run_id, out=config.out, mode=mode,
                 scenario=scenario_record(sc, params),
-                params=params_record(params, mode=mode, extra={"run_id": config.run_id}),
+                params=params_record(params, mode=mode, extra={"run_id": config.run_id,
+                                                                      "order": config.order}),
                 expected_exits=n, timeout_s=config.timeout_s, overwrite=config.overwrite,
                 flush_interval_s=config.recorder_flush_interval_s,
                 max_log_duration_s=config.max_log_duration_s,
@@ -312,7 +323,9 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 watch.on_plan = lambda msg: progress.update(1)
             roster = None if config.realtime else tuple(sc.roster())
             coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
-                                          roster=roster, log_level="WARNING")
+                                          roster=roster, log_level="WARNING",
+                                          order=config.order,
+                                          road=params.to_dict()["road"])
             if config.realtime:
                 # Real time: the coordinator first, so that each agent announces at its own
                 # admission time (or, when the machine is too slow for the pace, as soon as it

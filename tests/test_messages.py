@@ -16,6 +16,7 @@ from signalfree.common.messages import (
     AssignMessage,
     EventMessage,
     PlanMessage,
+    ReassignMessage,
     decode_message,
     message_fields,
 )
@@ -32,7 +33,9 @@ EXIT = PlanMessage(vid="v04", order=4, direction="S", vtype="bev", k=80, t=16.0,
                    status="exit", pid=78)
 EVENT = EventMessage(event="vanished", vid="v02", t=4.5, source="coordinator",
                      detail={"k": 12, "plans": 13, "assigned": True})
-SAMPLES = [ANNOUNCE, ASSIGN, PLAN, EXIT, EVENT]
+REASSIGN = ReassignMessage(vid="v03", order=4, direction="E", t=4.0, leader=None,
+                           lateral="v05", opposite=None, policy="mindelay")
+SAMPLES = [ANNOUNCE, ASSIGN, REASSIGN, PLAN, EXIT, EVENT]
 
 
 def raw(msg) -> dict:

@@ -7,7 +7,9 @@ process (``signalfree.launch.inprocess``). Its life:
 1. ``start()``: subscribe to its assign and relay keys, declare its liveliness token, announce
    itself (admission time and speed) to the coordinator.
 2. The coordinator's AssignMessage gives its crossing order and its predecessors h, q, p; the
-   plans of those arrive relayed, history first.
+   plans of those arrive relayed, history first. Under a reordering crossing-order policy,
+   ReassignMessages (all of them before the AssignMessage) name the predecessors that hold
+   from a later sim time on: each step uses those in force at its own t (``predecessors_at``).
 3. Before step 0, the entry rule (``neighbours.entry_hold``) decides when it enters, from its
    lane leader's plans: it may hold the entry past ``admit_s`` (an ``entry_delayed`` event).
 4. Each step k: when ``ready()`` — in deterministic mode, once every predecessor's plan current
@@ -44,6 +46,7 @@ from signalfree.common.messages import (
     AssignMessage,
     EventMessage,
     PlanMessage,
+    ReassignMessage,
     decode_message,
 )
 from signalfree.common.params import Params
@@ -92,6 +95,8 @@ class AgentCore:
                                      mpc=mpc)
         self.stats = AgentStats()
         self.assign: AssignMessage | None = None
+        # a reordering policy's reassignments, in time order; each holds from its ``t`` on
+        self.changes: list[ReassignMessage] = []
         self.tracks: dict[str, PredecessorTrack] = {}
         self.done = False
         self.changed = threading.Condition()  # notified on every message that may unblock
@@ -138,16 +143,27 @@ class AgentCore:
 
     def _on_assign(self, key: str, payload: bytes) -> None:
         try:
-            msg = AssignMessage.decode(payload)
+            msg = decode_message(payload)
         except MessageError as exc:
             return self._drop(DropReason.UNDECODABLE, str(exc))
+        if not isinstance(msg, (AssignMessage, ReassignMessage)):
+            return self._drop(DropReason.UNDECODABLE, f"a {type(msg).__name__} on the assign key")
         if msg.vid != self.spec.vid:
             return self._drop(DropReason.WRONG_VID, f"assign for {msg.vid}")
         with self.changed:
+            if isinstance(msg, ReassignMessage):
+                # roster mode: every reassignment comes before the assignment
+                if self.assign is None and msg not in self.changes:
+                    self.changes.append(msg)
+                    self.changes.sort(key=lambda c: c.t)
+                return
             if self.assign is None:
                 self.assign = msg
-                for vid in {msg.leader, msg.lateral, msg.opposite} - {None}:
-                    self.tracks[vid] = PredecessorTrack(vid, self.p, hold_s=self.hold_s)
+                for m in [msg, *self.changes]:
+                    for vid in (m.leader, m.lateral, m.opposite):
+                        if vid is not None and vid not in self.tracks:
+                            self.tracks[vid] = PredecessorTrack(vid, self.p,
+                                                                hold_s=self.hold_s)
                 # relays and the assignment arrive on two subscriptions, whose callbacks Zenoh
                 # may run in either order: what came first was kept for now
                 early, self._early = self._early, []
@@ -229,7 +245,16 @@ class AgentCore:
             if self.realtime:
                 return True
             t = self.ctl.state.t_s
-            return all(tr.ready_for(t) for tr in self.tracks.values())
+            return all(self.tracks[v].ready_for(t) for v in self.predecessors_at(t) if v)
+
+    def predecessors_at(self, t_s: float) -> tuple[str | None, str | None, str | None]:
+        """(h, q, p) in force at sim time ``t_s``: the assignment's, or the latest
+        reassignment's with ``t`` ≤ ``t_s``."""
+        m = self.assign
+        for change in self.changes:
+            if change.t <= t_s:
+                m = change
+        return (m.leader, m.lateral, m.opposite)
 
     def _track(self, vid: str | None) -> PredecessorTrack | None:
         return self.tracks.get(vid) if vid else None
@@ -250,9 +275,9 @@ class AgentCore:
             self.done = True
             return msg
         with self.changed:
-            prov = build_bounds(state, self.p, leader=self._track(a.leader),
-                                lateral=self._track(a.lateral),
-                                opposite=self._track(a.opposite), latest=self.realtime)
+            h, q, o = self.predecessors_at(state.t_s)
+            prov = build_bounds(state, self.p, leader=self._track(h), lateral=self._track(q),
+                                opposite=self._track(o), latest=self.realtime)
         step = self.ctl.step(prov.bounds)
         r = step.result
         msg = PlanMessage(**common, pred_t=tuple(map(float, r.pred_t_s)),

@@ -1,0 +1,107 @@
+"""Crossing-order policies side by side on the same arrivals, against the conflict-free floor.
+
+Each row is one in-process deterministic run (``launch/inprocess.py``) judged by the one
+assessment (``launch/analysis/assessment.py``): travel time = exit from the merging zone −
+arrival at the control zone, entry delays included, over completed trips.
+
+The **conflict-free floor** is measured, not computed: the same arrivals are run twice more
+under FIFO, once with only the N/S CAVs and once with only the E/W CAVs (each axis alone, so
+no CAV ever waits for a crossing one; the lane and opposite rules still hold), and the floor
+is the mean travel time over the two runs' trips together.
+
+Use::
+
+    rows = compare(scenario, params, orders=("fifo", "mindelay"))
+    print(format_table(rows))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from signalfree.common.params import Params
+from signalfree.common.scenario import Scenario
+from signalfree.coordinator.ordering import DEFAULT_ORDER, ORDER_POLICIES
+from signalfree.launch.analysis.assessment import assess
+from signalfree.launch.inprocess import run_inprocess
+
+AXES = ("NS", "EW")
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str  # "signalfree fifo", "floor (each axis alone)", ...
+    n: int  # completed trips
+    mean_s: float | None  # mean travel time [s]
+    p95_s: float | None  # 95th percentile of travel time [s]
+    violations: int | None  # safety violations (None: not judged, e.g. SUMO)
+    reordered: int | None = None  # arrivals placed ahead of FIFO's place
+    decision_cpu_p99_ms: float | None = None  # CPU time of the order decision per arrival
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _stats(times: Sequence[float]) -> tuple[float | None, float | None]:
+    if not len(times):
+        return None, None
+    return float(np.mean(times)), float(np.percentile(times, 95))
+
+
+def axis_scenario(scenario: Scenario, axis: str) -> Scenario:
+    """The CAVs of ``scenario`` on one axis ("NS" or "EW"), same arrivals and admissions."""
+    return dataclasses.replace(
+        scenario, vehicles=tuple(v for v in scenario.vehicles if v.direction in axis))
+
+
+def policy_row(scenario: Scenario, params: Params, order: str = DEFAULT_ORDER) -> Row:
+    r = run_inprocess(scenario, params, order=order)
+    a = assess(r.plans, params, scenario=scenario)
+    mean, p95 = _stats([t.total_s for t in a.travel.values()])
+    cpu = r.ordering.get("decision_cpu_s")
+    return Row(f"signalfree {order}", len(a.travel), mean, p95, len(a.verdict.violations),
+               r.ordering.get("reordered", 0),
+               float(np.percentile(cpu, 99)) * 1e3 if cpu else None)
+
+
+def floor_row(scenario: Scenario, params: Params) -> Row:
+    times: list[float] = []
+    violations = 0
+    for axis in AXES:
+        sub = axis_scenario(scenario, axis)
+        if not sub.vehicles:
+            continue
+        r = run_inprocess(sub, params)
+        a = assess(r.plans, params, scenario=sub)
+        times += [t.total_s for t in a.travel.values()]
+        violations += len(a.verdict.violations)
+    mean, p95 = _stats(times)
+    return Row("floor (each axis alone)", len(times), mean, p95, violations)
+
+
+def compare(scenario: Scenario, params: Params, *,
+            orders: Sequence[str] = ORDER_POLICIES) -> list[Row]:
+    """One row per policy, then the floor."""
+    return [policy_row(scenario, params, o) for o in orders] + [floor_row(scenario, params)]
+
+
+def format_table(rows: Sequence[Row], floor: float | None = None) -> str:
+    """A plain-text table; ``floor`` (default: the floor row's mean) gives the gap column."""
+    if floor is None:
+        floor = next((r.mean_s for r in rows if r.name.startswith("floor")), None)
+
+    def f(x, spec=".2f"):
+        return "-" if x is None else format(x, spec)
+
+    lines = [f"{'':28} {'trips':>5} {'mean [s]':>9} {'p95 [s]':>8} {'gap to floor':>12} "
+             f"{'violations':>10} {'reordered':>9} {'order CPU p99 [ms]':>18}"]
+    for r in rows:
+        gap = None if floor is None or r.mean_s is None else r.mean_s - floor
+        lines.append(f"{r.name:28} {r.n:>5} {f(r.mean_s):>9} {f(r.p95_s):>8} "
+                     f"{f(gap, '+.2f'):>12} {f(r.violations, 'd'):>10} "
+                     f"{f(r.reordered, 'd'):>9} {f(r.decision_cpu_p99_ms, '.3f'):>18}")
+    return "\n".join(lines)
