@@ -78,6 +78,8 @@ COMMANDS: dict[str, CommandSpec] = {
     "foxglove": CommandSpec("log_foxglove", "serve or convert a log for Foxglove"),
     "recover": CommandSpec("log_recover", "rewrite the complete part of a truncated log"),
     "study": CommandSpec("study", "the paper's parameter studies over many runs"),
+    "compare": CommandSpec("compare", "crossing-order policies, the conflict-free floor and "
+                                      "SUMO's signals on the same arrivals: one table"),
 }
 
 Handler = Callable[[argparse.Namespace], int]

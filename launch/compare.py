@@ -9,15 +9,24 @@ under FIFO, once with only the N/S CAVs and once with only the E/W CAVs (each ax
 no CAV ever waits for a crossing one; the lane and opposite rules still hold), and the floor
 is the mean travel time over the two runs' trips together.
 
+The **signalised baseline** rows (SUMO actuated and static signals, ``launch/sumo_baseline.py``)
+are added when SUMO is installed (``pip install 'signalfree[sumo]'``); ``signalfree compare
+--sumo`` requires them (exit 2 with the install hint if SUMO is missing).
+
 Use::
 
     rows = compare(scenario, params, orders=("fifo", "mindelay"))
     print(format_table(rows))
+
+or ``signalfree compare [--scenario FILE | --vehicles N --rate R --seed S --fleet F]
+[--orders fifo,mindelay] [--sumo | --no-sumo] [--json]``.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -83,10 +92,63 @@ def floor_row(scenario: Scenario, params: Params) -> Row:
     return Row("floor (each axis alone)", len(times), mean, p95, violations)
 
 
+def sumo_rows(scenario: Scenario, params: Params) -> list[Row]:
+    """SUMO with an actuated and a static signal on the same arrivals (needs SUMO)."""
+    from signalfree.launch.sumo_baseline import SIGNAL_TYPES, run_sumo
+
+    rows = []
+    for signal in SIGNAL_TYPES:
+        res = run_sumo(scenario, params, signal)
+        mean, p95 = _stats(list(res.travel_s.values()))
+        rows.append(Row(f"SUMO {signal} signal", len(res.travel_s), mean, p95, None))
+    return rows
+
+
 def compare(scenario: Scenario, params: Params, *,
-            orders: Sequence[str] = ORDER_POLICIES) -> list[Row]:
-    """One row per policy, then the floor."""
-    return [policy_row(scenario, params, o) for o in orders] + [floor_row(scenario, params)]
+            orders: Sequence[str] = ORDER_POLICIES, sumo: bool | None = None) -> list[Row]:
+    """One row per policy, then the floor, then SUMO's (``sumo``: None = if installed)."""
+    from signalfree.launch.sumo_baseline import available
+
+    rows = [policy_row(scenario, params, o) for o in orders] + [floor_row(scenario, params)]
+    if sumo or (sumo is None and available()):
+        rows += sumo_rows(scenario, params)
+    return rows
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from signalfree.launch.configuration import add_arguments as add_configuration
+
+    add_configuration(p)  # --params --scenario --set --vehicles --rate --seed --fleet
+    p.add_argument("--orders", default=",".join(ORDER_POLICIES),
+                   help="comma-separated crossing-order policies (default: %(default)s)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--sumo", action="store_true", default=None,
+                       help="require the SUMO rows (default: add them if SUMO is installed)")
+    group.add_argument("--no-sumo", dest="sumo", action="store_false")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
+
+
+def command(args: argparse.Namespace) -> int:
+    from signalfree.common.errors import ConfigError
+    from signalfree.launch.configuration import from_args
+
+    orders = [o.strip() for o in args.orders.split(",") if o.strip()]
+    bad = [o for o in orders if o not in ORDER_POLICIES]
+    if bad or not orders:
+        raise ConfigError(f"unknown crossing-order policy {', '.join(bad) or '(none)'}; "
+                          f"choose from {', '.join(ORDER_POLICIES)}")
+    if args.sumo:
+        from signalfree.launch.sumo_baseline import find_binary
+
+        find_binary("sumo")
+        find_binary("netconvert")
+    configuration = from_args(args)
+    rows = compare(configuration.scenario, configuration.params, orders=orders, sumo=args.sumo)
+    if args.json:
+        print(json.dumps([r.to_dict() for r in rows], indent=2))
+    else:
+        print(format_table(rows))
+    return 0
 
 
 def format_table(rows: Sequence[Row], floor: float | None = None) -> str:

@@ -23,7 +23,7 @@ from signalfree.common.messages import PlanMessage, decode_message
 from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
 from signalfree.coordinator.node import Coordinator
-from signalfree.coordinator.ordering import DEFAULT_ORDER
+from signalfree.coordinator.ordering import DEFAULT_ORDER, OrderPolicy
 from signalfree.vehicle_agent.agent import AgentCore, AgentSpec
 from signalfree.vehicle_agent.mpc import LocalMpc
 
@@ -42,8 +42,8 @@ def agent_specs(scenario: Scenario) -> list[AgentSpec]:
 
 def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
                   record_path: str | None = None, metadata: dict | None = None,
-                  progress=None, order: str = DEFAULT_ORDER) -> InProcessResult:
-    """Run ``scenario`` to the end; ``order``: the crossing-order policy (ORDER_POLICIES)."""
+                  progress=None, order: "str | OrderPolicy" = DEFAULT_ORDER) -> InProcessResult:
+    """Run ``scenario`` to the end; ``order``: the crossing-order policy (a name of ORDER_POLICIES, or a policy)."""
     keys = RunKeys(run_id)
     result = InProcessResult()
     mpcs: dict[str, LocalMpc] = {}
