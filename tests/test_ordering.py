@@ -184,3 +184,15 @@ def test_a_reordered_run_is_safe_and_bit_identical_twice() -> None:
     assert all(math.isfinite(t.total_s) for t in fifo.travel.values())
     # the orders the plans carry are the coordinator's final orders, a permutation of 1..n
     assert sorted(ps[0].order for ps in runs[0].plans.values()) == list(range(1, 9))
+
+
+def test_run_takes_order_and_records_it(capsys) -> None:
+    import json
+
+    from signalfree.launch.cli import main
+
+    assert main(["run", "--order", "mindelay", "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["order"] == "mindelay"
+    assert main(["run", "--order", "mindelay", "--realtime", "2", "--print-config"]) == 2
+    assert "needs the deterministic mode" in capsys.readouterr().err
+    assert main(["run", "--order", "best", "--print-config"]) == 2
