@@ -2,10 +2,12 @@
 
 For the paper's 20-CAV scenario (mixed, seed 1, 700 veh/h/lane) and a 100-CAV mixed scenario
 at 700 veh/h/lane (seed 5): every policy of ``ORDER_POLICIES`` on the same arrivals, and the
-conflict-free floor (each axis alone, ``launch/compare.py``). Deterministic in-process runs,
-so the numbers are the same on any machine; only the CPU column depends on the load.
+conflict-free floor (each axis alone), each CAV alone (solo) and SUMO's actuated and static
+signals when SUMO is installed (``launch/compare.py``). ``--seeds 1,2,3,4,5`` adds the mean
+over those seeds of 20-CAV mixed scenarios. Deterministic in-process runs, so the numbers are
+the same on any machine; only the CPU column depends on the load.
 
-Run: ``python benchmarks/ordering.py [--json]``
+Run: ``python benchmarks/ordering.py [--seeds 1,2,3,4,5] [--json]``
 """
 
 from __future__ import annotations
@@ -15,13 +17,27 @@ import json
 
 from signalfree.common.params import Params
 from signalfree.common.scenario import generate, paper_default
-from signalfree.launch.compare import compare, format_table
+from signalfree.launch.compare import Row, compare, format_table
+
+
+def mean_row(rows: list[Row]) -> Row:
+    """The mean of one row over several scenarios (means of the per-scenario figures)."""
+    def avg(field):
+        values = [getattr(r, field) for r in rows]
+        return None if any(v is None for v in values) else sum(values) / len(values)
+
+    first = rows[0]
+    return Row(first.name, sum(r.n for r in rows), avg("mean_s"), avg("p95_s"),
+               None if first.violations is None else sum(r.violations for r in rows),
+               None if first.reordered is None else sum(r.reordered for r in rows),
+               avg("decision_cpu_p99_ms"))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--only", choices=("20", "100"), help="one scenario only")
+    ap.add_argument("--only", choices=("20", "100", "seeds"), help="one scenario only")
+    ap.add_argument("--seeds", default="", help="comma-separated seeds of 20-CAV scenarios")
     args = ap.parse_args()
     params = Params()
     cases = {"20": ("paper: 20 mixed, seed 1, 700 veh/h/lane", paper_default(params.road,
@@ -39,6 +55,16 @@ def main() -> None:
             print(title)
             print(format_table(rows))
             print(flush=True)
+    seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    if seeds and args.only in (None, "seeds"):
+        per_seed = [compare(generate(20, 700.0, seed=s, fleet="mixed", road=params.road,
+                                     body=params.body), params) for s in seeds]
+        title = f"20 mixed, 700 veh/h/lane, mean over seeds {','.join(map(str, seeds))}"
+        rows = [mean_row(group) for group in zip(*per_seed)]
+        out[title] = [r.to_dict() for r in rows]
+        if not args.json:
+            print(title)
+            print(format_table(rows))
     if args.json:
         print(json.dumps(out, indent=2))
 

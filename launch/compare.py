@@ -7,7 +7,9 @@ arrival at the control zone, entry delays included, over completed trips.
 The **conflict-free floor** is measured, not computed: the same arrivals are run twice more
 under FIFO, once with only the N/S CAVs and once with only the E/W CAVs (each axis alone, so
 no CAV ever waits for a crossing one; the lane and opposite rules still hold), and the floor
-is the mean travel time over the two runs' trips together.
+is the mean travel time over the two runs' trips together. The **solo** row is each CAV alone on
+an empty road (``signalfree solo``: same type and entry speed, no entry delay); the
+``control delay`` column is a row's mean travel time minus the solo mean (issue 9's measure).
 
 The **signalised baseline** rows (SUMO actuated and static signals, ``launch/sumo_baseline.py``)
 are added when SUMO is installed (``pip install 'signalfree[sumo]'``); ``signalfree compare
@@ -104,12 +106,27 @@ def sumo_rows(scenario: Scenario, params: Params) -> list[Row]:
     return rows
 
 
+def solo_row(scenario: Scenario, params: Params) -> Row:
+    from signalfree.vehicle_agent.controller import run_solo
+
+    cache: dict[tuple[str, float], float] = {}
+    times = []
+    for v in scenario.vehicles:
+        key = (v.vtype, v.v0_mps)
+        if key not in cache:
+            cache[key] = run_solo(v.vtype, v.v0_mps, params).travel_time_s
+        times.append(cache[key])
+    mean, p95 = _stats(times)
+    return Row("solo (each CAV alone)", len(times), mean, p95, None)
+
+
 def compare(scenario: Scenario, params: Params, *,
             orders: Sequence[str] = ORDER_POLICIES, sumo: bool | None = None) -> list[Row]:
-    """One row per policy, then the floor, then SUMO's (``sumo``: None = if installed)."""
+    """One row per policy, the floor, solo, then SUMO's (``sumo``: None = if installed)."""
     from signalfree.launch.sumo_baseline import available
 
-    rows = [policy_row(scenario, params, o) for o in orders] + [floor_row(scenario, params)]
+    rows = [policy_row(scenario, params, o) for o in orders] + [floor_row(scenario, params),
+                                                                 solo_row(scenario, params)]
     if sumo or (sumo is None and available()):
         rows += sumo_rows(scenario, params)
     return rows
@@ -152,18 +169,22 @@ def command(args: argparse.Namespace) -> int:
 
 
 def format_table(rows: Sequence[Row], floor: float | None = None) -> str:
-    """A plain-text table; ``floor`` (default: the floor row's mean) gives the gap column."""
+    """A plain-text table; ``floor`` (default: the floor row's mean) gives the gap column, the
+    solo row's mean the control-delay column."""
     if floor is None:
         floor = next((r.mean_s for r in rows if r.name.startswith("floor")), None)
+    solo = next((r.mean_s for r in rows if r.name.startswith("solo")), None)
 
     def f(x, spec=".2f"):
         return "-" if x is None else format(x, spec)
 
     lines = [f"{'':28} {'trips':>5} {'mean [s]':>9} {'p95 [s]':>8} {'gap to floor':>12} "
+             f"{'control delay':>13} "
              f"{'violations':>10} {'reordered':>9} {'order CPU p99 [ms]':>18}"]
     for r in rows:
         gap = None if floor is None or r.mean_s is None else r.mean_s - floor
+        delay = None if solo is None or r.mean_s is None else r.mean_s - solo
         lines.append(f"{r.name:28} {r.n:>5} {f(r.mean_s):>9} {f(r.p95_s):>8} "
-                     f"{f(gap, '+.2f'):>12} {f(r.violations, 'd'):>10} "
+                     f"{f(gap, '+.2f'):>12} {f(delay, '.2f'):>13} {f(r.violations, 'd'):>10} "
                      f"{f(r.reordered, 'd'):>9} {f(r.decision_cpu_p99_ms, '.3f'):>18}")
     return "\n".join(lines)
