@@ -60,8 +60,8 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Iterator, Sequence
 
 from signalfree.common.errors import ConfigError
 from signalfree.common.messages import (
@@ -72,6 +72,7 @@ from signalfree.common.messages import (
     PlanMessage,
     ReassignMessage,
 )
+from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.coordinator.ordering import (
     OPPOSITE,
     PERPENDICULAR,
@@ -79,7 +80,6 @@ from signalfree.coordinator.ordering import (
     CrossingOrder,
     OrderPolicy,
 )
-from signalfree.common.vocabulary import DropReason, EventName
 
 log = logging.getLogger(__name__)
 

@@ -42,8 +42,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 from signalfree.common.errors import ConfigError
 from signalfree.common.params import RoadParams
@@ -83,7 +83,7 @@ class ZoneModel:
     lane_margin_s: float = 0.5  # [s] over t_δ between a CAV and its lane leader
 
     @classmethod
-    def of(cls, road: RoadParams) -> "ZoneModel":
+    def of(cls, road: RoadParams) -> ZoneModel:
         return cls(road.control_zone_m, road.merging_zone_m, road.v_max_mps, road.v_exit_mps,
                    road.a_max_mps2, road.t_delta_s)
 

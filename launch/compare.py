@@ -29,11 +29,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
-
 from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
 from signalfree.coordinator.ordering import DEFAULT_ORDER, ORDER_POLICIES
@@ -178,9 +177,10 @@ def format_table(rows: Sequence[Row], floor: float | None = None) -> str:
     def f(x, spec=".2f"):
         return "-" if x is None else format(x, spec)
 
-    lines = [f"{'':28} {'trips':>5} {'mean [s]':>9} {'p95 [s]':>8} {'gap to floor':>12} "
-             f"{'control delay':>13} "
-             f"{'violations':>10} {'reordered':>9} {'order CPU p99 [ms]':>18}"]
+    header = (f"{'':28} {'trips':>5} {'mean [s]':>9} {'p95 [s]':>8} {'gap to floor':>12} "
+              f"{'control delay':>13} "
+              f"{'violations':>10} {'reordered':>9} {'order CPU p99 [ms]':>18}")
+    lines = [header]
     for r in rows:
         gap = None if floor is None or r.mean_s is None else r.mean_s - floor
         delay = None if solo is None or r.mean_s is None else r.mean_s - solo

@@ -42,7 +42,7 @@ def agent_specs(scenario: Scenario) -> list[AgentSpec]:
 
 def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
                   record_path: str | None = None, metadata: dict | None = None,
-                  progress=None, order: "str | OrderPolicy" = DEFAULT_ORDER) -> InProcessResult:
+                  progress=None, order: str | OrderPolicy = DEFAULT_ORDER) -> InProcessResult:
     """Run ``scenario`` to the end. ``order``: the crossing-order policy, a name of
     ``ORDER_POLICIES`` or an ``OrderPolicy``."""
     keys = RunKeys(run_id)

@@ -36,7 +36,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
 from signalfree.common.errors import ConfigError, SignalfreeError
 from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
@@ -129,7 +128,8 @@ def _write_routes(work: Path, scenario: Scenario, params: Params) -> Path:
 
 def _call(cmd: list[str], work: Path) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith("SUMO_")}
-    proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env=env, timeout=600)
+    proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env=env, timeout=600,
+                          check=False)
     if proc.returncode != 0:
         raise SignalfreeError(f"{Path(cmd[0]).name} failed ({proc.returncode}): "
                               f"{(proc.stderr or proc.stdout).strip()[-400:]}")

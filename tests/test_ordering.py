@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 
 import pytest
-
 from signalfree.common.bus import InMemoryBus
 from signalfree.common.errors import ConfigError
 from signalfree.common.keys import RunKeys
@@ -174,7 +173,7 @@ def test_a_reordered_run_is_safe_and_bit_identical_twice() -> None:
     sc = _small_scenario()
     runs = [run_inprocess(sc, P, order="mindelay") for _ in range(2)]
     assert runs[0].ordering["reordered"] >= 1
-    strip = lambda r: {v: [(m.k, m.t, m.v, m.order, m.used) for m in ps]  # noqa: E731
+    strip = lambda r: {v: [(m.k, m.t, m.v, m.order, m.used) for m in ps]
                        for v, ps in r.plans.items()}
     assert strip(runs[0]) == strip(runs[1])
     a = assess(runs[0].plans, P, scenario=sc)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from signalfree.common.errors import ConfigError
 from signalfree.common.params import Params
 from signalfree.common.scenario import from_vehicles
