@@ -139,3 +139,25 @@ def test_vanished_predecessor_does_not_block_its_followers(tmp_path):
     assert [e.vid for e in vanished] == ["v01"]
     assert vanished[0].detail["k"] <= v01[-1]
     assert summary["safety"]["ok"], summary["safety"]["violations"]
+
+
+def test_a_reordering_policy_is_safe_recorded_and_bit_identical_in_process(tmp_path):
+    from signalfree.common.messages import AssignMessage, ReassignMessage
+    from signalfree.launch.analysis.run_metadata import load_run
+    from signalfree.launch.inprocess import run_inprocess
+    from signalfree.launch.recording import metadata_values
+
+    sc, out, summary, code = run(tmp_path, 1, name="mindelay.mcap", order="mindelay")
+    assert code == 0 and summary["safety"]["ok"], summary["safety"]["violations"]
+    plans = plans_of(out)
+    with LogReader(out) as reader:
+        assert metadata_values(reader.metadata()["params"])["order"] == "mindelay"
+        load_run(reader.metadata())  # the extra key does not break the parameters
+        sent = [decode_message(r.payload) for r in reader.messages()
+                if r.topic.endswith("/assign")]
+    assigned = {m.vid: m.order for m in sent if isinstance(m, AssignMessage)}
+    assert assigned == {vid: ms[0].order for vid, ms in plans.items()}
+    assert any(isinstance(m, ReassignMessage) for m in sent)
+    # the crossing order is no longer the admission order: some CAV passes an earlier one
+    assert sorted(plans, key=lambda v: plans[v][0].order) != [v.vid for v in sc.vehicles]
+    assert applied(run_inprocess(sc, P, order="mindelay").plans) == applied(plans)
