@@ -37,7 +37,6 @@ from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
 from signalfree.coordinator.ordering import DEFAULT_ORDER, ORDER_POLICIES
 from signalfree.launch.analysis.assessment import assess
-from signalfree.launch.inprocess import run_inprocess
 
 AXES = ("NS", "EW")
 
@@ -68,8 +67,15 @@ def axis_scenario(scenario: Scenario, axis: str) -> Scenario:
         scenario, vehicles=tuple(v for v in scenario.vehicles if v.direction in axis))
 
 
+def _run(scenario: Scenario, params: Params, order: str = DEFAULT_ORDER):
+    # imported here: a command module imports no cvxpy at its top (launch/cli.py)
+    from signalfree.launch.inprocess import run_inprocess
+
+    return run_inprocess(scenario, params, order=order)
+
+
 def policy_row(scenario: Scenario, params: Params, order: str = DEFAULT_ORDER) -> Row:
-    r = run_inprocess(scenario, params, order=order)
+    r = _run(scenario, params, order=order)
     a = assess(r.plans, params, scenario=scenario)
     mean, p95 = _stats([t.total_s for t in a.travel.values()])
     cpu = r.ordering.get("decision_cpu_s")
@@ -85,7 +91,7 @@ def floor_row(scenario: Scenario, params: Params) -> Row:
         sub = axis_scenario(scenario, axis)
         if not sub.vehicles:
             continue
-        r = run_inprocess(sub, params)
+        r = _run(sub, params)
         a = assess(r.plans, params, scenario=sub)
         times += [t.total_s for t in a.travel.values()]
         violations += len(a.verdict.violations)
