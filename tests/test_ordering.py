@@ -155,6 +155,10 @@ def test_the_agent_waits_for_a_new_predecessor_only_from_its_time() -> None:
         bus.publish(KEYS.relay("v2"), plan("v1", 1, 0.7).encode())
         assert c.ready()  # at t = 0.5 only v1 counts, and its plan current at 0.5 is known
         assert not c.stats.dropped
+        bus.publish(KEYS.assign("v2"), ReassignMessage(
+            "v2", 3, "E", 0.9, None, "v9", None, "mindelay").encode())
+        assert c.stats.dropped == {"out_of_order": 1}  # too late: the schedule is in use
+        assert c.predecessors_at(1.0) == (None, "v3", None)
 
 
 def _small_scenario():

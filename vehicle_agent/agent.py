@@ -152,8 +152,12 @@ class AgentCore:
             return self._drop(DropReason.WRONG_VID, f"assign for {msg.vid}")
         with self.changed:
             if isinstance(msg, ReassignMessage):
-                # roster mode: every reassignment comes before the assignment
-                if self.assign is None and msg not in self.changes:
+                # roster mode: every reassignment comes before the assignment; one after it
+                # would change a schedule already in use
+                if self.assign is not None:
+                    return self._drop(DropReason.OUT_OF_ORDER,
+                                      f"reassignment at t={msg.t} after the assignment")
+                if msg not in self.changes:
                     self.changes.append(msg)
                     self.changes.sort(key=lambda c: c.t)
                 return
