@@ -63,6 +63,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_split_arguments(p)  # --max-log-duration, --max-log-size (checked by split_limits)
     p.add_argument("--realtime", type=float, metavar="X",
                    help="pace by the wall clock at X times real time (not deterministic)")
+    from signalfree.coordinator.ordering import DEFAULT_ORDER, ORDER_POLICIES
+
+    p.add_argument("--order", choices=ORDER_POLICIES, default=DEFAULT_ORDER,
+                   help="crossing-order policy of the coordinator (default: %(default)s, the "
+                        "paper's; docs/coordinator.md)")
     p.add_argument("--price", default="2022-10", help="price period for the costs")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--print-config", action="store_true",
@@ -102,6 +107,7 @@ class RunConfig:
     sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
     max_log_duration_s: float | None = None  # [s of log time] RecorderConfig's, splits the log
     max_log_size_mb: float | None = None  # [MB] RecorderConfig's
+    order: str = "fifo"  # crossing-order policy (coordinator/ordering.py, ORDER_POLICIES)
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:
@@ -130,10 +136,14 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     price(args.price)  # an unknown period is a ConfigError now, not after the run
     from signalfree.launch.mesh import check_router_count
 
+    if args.order != "fifo" and args.realtime is not None:
+        raise ConfigError(f"--order {args.order} reorders CAVs: it needs the deterministic "
+                          "mode (no --realtime)")
     return RunConfig(configuration.scenario, configuration.params, out, run_id, args.realtime,
                      args.price, args.timeout, not args.no_progress and not args.json,
                      args.foxglove, args.overwrite, sources=dict(configuration.sources),
-                     routers=check_router_count(args.routers), **split_limits(args))
+                     routers=check_router_count(args.routers), order=args.order,
+                     **split_limits(args))
 
 
 def print_config(config: RunConfig) -> None:
@@ -143,6 +153,7 @@ def print_config(config: RunConfig) -> None:
         "run_id": config.run_id, "out": str(config.out),
         "mode": "realtime" if config.realtime else "deterministic",
         "realtime": config.realtime,
+        "order": config.order,
         "scenario": config.scenario.to_dict(),
         "params": config.params.to_dict(),
         "sources": config.sources,
@@ -329,7 +340,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
             rec_cfg = RecorderConfig(
                 endpoint=router.endpoint, run_id=config.run_id, out=config.out, mode=mode,
                 scenario=scenario_record(sc, params),
-                params=params_record(params, mode=mode, extra={"run_id": config.run_id}),
+                params=params_record(params, mode=mode, extra={"run_id": config.run_id,
+                                                                      "order": config.order}),
                 expected_exits=n, timeout_s=config.timeout_s, overwrite=config.overwrite,
                 flush_interval_s=config.recorder_flush_interval_s,
                 max_log_duration_s=config.max_log_duration_s,
@@ -348,7 +360,9 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 watch.on_plan = lambda msg: progress.update(1)
             roster = None if config.realtime else tuple(sc.roster())
             coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
-                                          roster=roster, log_level="WARNING")
+                                          roster=roster, log_level="WARNING",
+                                          order=config.order,
+                                          road=params.to_dict()["road"])
             if config.realtime:
                 # Real time: the coordinator first, so that each agent announces at its own
                 # admission time (or, when the machine is too slow for the pace, as soon as it
