@@ -239,8 +239,17 @@ class SolverSettings:
     # nothing and the relaxation stays tight; "relaxed": the relaxed ζ, as in eqs. 12 and 17,
     # which lets a plan inflate ζ to get more (regenerative) force than the power allows
     power_bounds: str = "reference"
+    # what every time LOWER bound (rear-end eq. 22, lateral eq. 23, opposite eq. 25) is put on:
+    # "tangent" (default): a conservative linear estimate of the true time of the planned
+    # speeds (docs/models.md §5.4), so inflating ζ helps no bound and the relaxation stays
+    # tight; "relaxed": the relaxed time Σζ Δs, as printed, which a plan meets by inflating ζ
+    # ("waiting" at full speed) instead of slowing down
+    time_bounds: str = "tangent"
 
     def __post_init__(self) -> None:
+        if self.time_bounds not in ("tangent", "relaxed"):
+            raise ConfigError(f"solver.time_bounds must be 'tangent' or 'relaxed', got "
+                              f"{self.time_bounds!r}")
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ConfigError("solver.max_iter must be a positive integer")
         if not isinstance(self.max_relinearisations, int) or self.max_relinearisations < 0:
@@ -309,6 +318,20 @@ class Params:
                 raise UnknownKeyError("params", [group], list(merged))
             merged[group] = {**merged[group], **values}
         return Params.from_dict(merged)
+
+
+# Formulation presets: parameter overrides laid over the defaults (``--formulation``,
+# ``launch/configuration.py``) before any file or ``--set``. "corrected" is the default
+# formulation (docs/models.md); "paper" is the local problem as printed (eqs. 1b, 4, 12, 17,
+# 22–27): time lower bounds on Σζ Δs, Euler time, the printed braking bound, power bounds on
+# the relaxed ζ, and eq. 27's SOC term from the horizon's start. It is there to show why the
+# corrections exist (docs/models.md §5.4, docs/study.md), not to run studies with.
+FORMULATIONS: dict[str, dict[str, dict[str, Any]]] = {
+    "corrected": {},
+    "paper": {"solver": {"time_bounds": "relaxed", "trapezoid_time": False,
+                         "braking_bound": "paper", "power_bounds": "relaxed"},
+              "weights": {"soc_reference": "horizon"}},
+}
 
 
 def from_mapping(cls: type[T], data: Mapping[str, Any], where: str) -> T:

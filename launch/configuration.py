@@ -7,7 +7,9 @@ Every command that takes parameters or traffic goes through here: ``run``, the n
 ``study``. The precedence is the same everywhere; a later level wins:
 
 1. the defaults (``common/params.py``; for the traffic, the paper's scenario:
-   ``common.scenario.TRAFFIC_DEFAULTS``);
+   ``common.scenario.TRAFFIC_DEFAULTS``), with the ``--formulation`` preset laid over them
+   (``common.params.FORMULATIONS``: ``corrected``, the default, or ``paper``, the local problem
+   as printed);
 2. the ``--params FILE.toml`` file (tables ``road``, ``body``, ``shev``, ``cv``, ``bev``,
    ``weights``, ``solver``);
 3. the ``--scenario FILE.toml`` file: its ``[params]`` tables and its traffic keys;
@@ -23,13 +25,14 @@ is checked as it is applied, so an error names the file or the flag that made it
 
 Use::
 
-    add_arguments(parser)                      # --params --scenario --set [--vehicles ...]
+    add_arguments(parser)                      # --formulation --params --scenario --set [...]
     config = from_args(args)                   # a Configuration
     config.params, config.scenario             # the final Params and Scenario
     config.sources["params.road.t_delta_s"]    # "default", "params file p.toml",
                                                # "scenario file s.toml" or "cli --set"
     print(json.dumps(config.to_dict()))        # what --print-config shows
     load(params_file="p.toml", scenario_file="s.toml", settings=["road.t_delta_s=2"])
+    load(formulation="paper")                  # the paper's formulation as printed
 """
 
 from __future__ import annotations
@@ -43,8 +46,9 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from signalfree.common.errors import ConfigError, UnknownKeyError
-from signalfree.common.params import Params
-from signalfree.common.scenario import FLEETS, MAX_VEHICLES, TRAFFIC_DEFAULTS, Scenario, generate, read_toml
+from signalfree.common.params import FORMULATIONS, Params
+from signalfree.common.scenario import (FLEETS, MAX_VEHICLES, TRAFFIC_DEFAULTS, Scenario,
+                                        generate, read_toml)
 
 DEFAULT = "default"
 CLI_SET = "cli --set"
@@ -76,11 +80,17 @@ class Configuration:
 
 def add_arguments(parser: argparse.ArgumentParser, *, traffic: bool = True,
                   scenario_help: str | None = None) -> None:
-    """``--params``, ``--scenario``, ``--set`` and, with ``traffic``, the four traffic flags.
+    """``--formulation``, ``--params``, ``--scenario``, ``--set`` and, with ``traffic``, the
+    four traffic flags.
 
     The traffic flags default to None, so that :func:`from_args` can tell a flag given on the
     command line from its default (and refuse one given with ``--scenario``).
     """
+    parser.add_argument("--formulation", choices=tuple(FORMULATIONS), default="corrected",
+                        help="corrected (default): the local problem as docs/models.md "
+                             "corrects it; paper: as printed (time bounds on Σζ, Euler time, "
+                             "eq. 4, relaxed power bounds, eq. 27's SOC term), to show why the "
+                             "corrections exist; --params and --set apply over it")
     parser.add_argument("--params", type=Path, metavar="FILE.toml",
                         help="parameter overrides (tables road, body, shev, cv, bev, weights, "
                              "solver); unknown keys are an error")
@@ -106,17 +116,19 @@ def from_args(args: argparse.Namespace, *, traffic: bool = True) -> Configuratio
     given). ``traffic=False``: the command has no traffic flags and needs a scenario only if
     ``--scenario`` is given."""
     flags = {name: getattr(args, name, None) for name in TRAFFIC_FLAGS} if traffic else {}
-    return load(params_file=getattr(args, "params", None),
+    return load(formulation=getattr(args, "formulation", None) or "corrected",
+                params_file=getattr(args, "params", None),
                 scenario_file=getattr(args, "scenario", None),
                 settings=getattr(args, "set", None) or (), traffic=traffic, **flags)
 
 
-def load(*, params_file: str | Path | None = None, scenario_file: str | Path | None = None,
-         settings: Sequence[str] = (), vehicles: int | None = None, rate: float | None = None,
-         seed: int | None = None, fleet: str | None = None,
+def load(*, formulation: str = "corrected", params_file: str | Path | None = None,
+         scenario_file: str | Path | None = None, settings: Sequence[str] = (),
+         vehicles: int | None = None, rate: float | None = None, seed: int | None = None, fleet: str | None = None,
          traffic: bool = True) -> Configuration:
     """The final configuration; see the module docstring for the precedence.
 
+    ``formulation``: a key of ``common.params.FORMULATIONS`` (``--formulation``).
     ``settings``: ``GROUP.KEY=VALUE`` strings (``--set``); VALUE is read as a TOML value, or
     taken as a bare string when it is not one (``solver.braking_bound=paper``). The traffic
     arguments are the flags' values, None when not given. ``traffic=False``: no scenario
@@ -137,6 +149,11 @@ def load(*, params_file: str | Path | None = None, scenario_file: str | Path | N
     merged = Params().to_dict()
     sources = {f"params.{group}.{key}": DEFAULT
                for group, values in merged.items() for key in values}
+    if formulation not in FORMULATIONS:
+        raise ConfigError(f"--formulation must be one of {', '.join(FORMULATIONS)}, got "
+                          f"{formulation!r}")
+    origin = f"formulation {formulation}"
+    _apply(merged, sources, FORMULATIONS[formulation], origin, f"--formulation {formulation}")
     if params_file is not None:
         origin = f"params file {params_file}"
         _apply(merged, sources, _read_params_file(Path(params_file)), origin, origin)

@@ -418,3 +418,18 @@ def test_node_processes_run_the_scenario_with_its_params(tmp_path):
     assert first and first.t >= b.admit_s - 1e-9  # entered no earlier than the file's rule
     summary = summarise_log(out, price("2022-10"))
     assert summary["safety"]["ok"] and summary["vehicles"] == 2
+
+
+def test_formulation_paper_is_a_preset_under_the_files_and_set():
+    c = configuration.load(formulation="paper", settings=["solver.braking_bound=tyre"],
+                           traffic=False)
+    s, w = c.params.solver, c.params.weights
+    assert (s.time_bounds, s.trapezoid_time, s.power_bounds, w.soc_reference) == \
+        ("relaxed", False, "relaxed", "horizon")
+    assert s.braking_bound == "tyre"  # --set wins over the preset
+    assert c.sources["params.solver.time_bounds"] == "formulation paper"
+    assert c.sources["params.solver.braking_bound"] == "cli --set"
+    d = configuration.load(traffic=False).params
+    assert d == Params() and d.solver.time_bounds == "tangent"  # the default is "corrected"
+    with pytest.raises(ConfigError, match="--formulation"):
+        configuration.load(formulation="printed", traffic=False)

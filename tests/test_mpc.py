@@ -204,3 +204,21 @@ def test_trip_soc_reference_keeps_the_shev_charge_sustaining():
         p = P.replace(weights={"soc_reference": ref})
         drain[ref] = P.shev.soc_initial - run_solo("shev", 8.0, p).soc_end
     assert drain["trip"] < 0.5 * drain["horizon"]
+
+
+@pytest.mark.parametrize("vtype", ["shev", "cv", "bev"])
+def test_time_bounds_on_the_relaxed_time_are_met_by_inflating_zeta(vtype):
+    # solver.time_bounds = "relaxed" (the paper as printed): a bound that asks for a wait is
+    # cheapest met by ζ > 1/v, "waiting" at speed; on the tangent (default) the plan slows down
+    soc = None if vtype == "cv" else 0.6
+    b = TimeBounds(np.full(N, np.nan), np.full(N, np.nan), lateral_exit_t_s=12.0)
+    state = VehicleState(60, 5.0, 0.5 * M * 10.0**2, soc, 1.0, 0.0)  # 30 m before L at 10 m/s
+    paper = P.replace(solver={"time_bounds": "relaxed"})
+    assert LocalMpc(vtype, paper).form.problem.is_dpp()
+    loose = LocalMpc(vtype, paper).solve(state, b)
+    tight = LocalMpc(vtype, P).solve(state, b)
+    assert tight.status == "optimal" and tight.relax_gap <= 1e-3
+    assert loose.relax_gap > 1e-2
+    j = ROAD.entry_step - state.k
+    assert loose.pred_t_s[j] < 12.0 - 1.0  # it promises to wait, and its speeds do not
+    assert tight.pred_t_s[j] >= 12.0

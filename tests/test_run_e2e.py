@@ -139,3 +139,18 @@ def test_vanished_predecessor_does_not_block_its_followers(tmp_path):
     assert [e.vid for e in vanished] == ["v01"]
     assert vanished[0].detail["k"] <= v01[-1]
     assert summary["safety"]["ok"], summary["safety"]["violations"]
+
+
+def test_formulation_paper_reproduces_the_loose_relaxation(tmp_path, capsys):
+    # the paper as printed (time bounds on Σζ, ...): on the 20-sHEV scenario of seed 1 its plans
+    # promise waits at speed (ζ·v − 1 > 1e-2 on >= 5 % of the steps) and the audit says so
+    from signalfree.launch import cli, open_log
+
+    out = tmp_path / "paper.mcap"
+    cli.main(["run", "--formulation", "paper", "--fleet", "shev", "--seed", "1", "--out",
+              str(out), "--no-progress", "--json"])
+    with open_log(out) as log:
+        gaps = [m.relax_gap for ms in log.plans.values() for m in ms]
+        warnings = log.assessment().verdict.warnings
+    assert sum(g > 1e-2 for g in gaps) >= 0.05 * len(gaps)
+    assert any(w.kind == "relax_gap" for w in warnings)

@@ -148,7 +148,8 @@ class MpcFormulation:
         # conservative linearised true time, relative to t(k): t_rel[j] = t(k+j+1) − t(k)
         E_prev0 = cp.hstack([np.zeros(1), self.E[:-1]])
         tau_lin = self.tau_c + cp.multiply(self.g_prev, E_prev0) + cp.multiply(self.g_next, self.E)
-        t_rel = cp.cumsum(tau_lin)
+        # solver.time_bounds = "relaxed": the bounds on Σζ Δs, as printed (loose: docs/models.md §5.4)
+        t_rel = cp.cumsum(tau_lin) if st.time_bounds == "tangent" else ds * cp.cumsum(self.zeta)
         k_beta = fit.a1_mps_per_j * KJ / abs(road.a_min_mps2)  # [s per kJ]
         self.k_beta = k_beta
         cons += [t_rel + sig[0] >= self.t_lb,
