@@ -10,6 +10,7 @@ import contextlib
 import io
 import json
 import logging
+import math
 import re
 import shutil
 from pathlib import Path
@@ -67,7 +68,10 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
     for needle in ("CV is always the most expensive", "11.5 s", "53 %", "2021 Q4", "83 %",
                    "30 %", "FIFO order"):
         assert any(needle in row for row in table), needle
-    assert "plain" in text and "SOC-corrected" in text
+    assert "plain" in text and "SOC-corrected" in text and "How this report measures" in text
+    assert "control-zone time" in text and "entry delay" in text
+    for row in table[3:7]:  # every gap verdict is reached on one measure, with its distance
+        assert re.search(r"(agrees|differs): [+-]\d+ pp from the paper", row), row
     assert "violation(s) over" in text and "max relaxation gap" in text  # the safety line
     assert "0.718" in text and "0.750" in text  # why the two gap claims cannot both hold
     for name in ("tradeoff.png", "tradeoff.svg", "prices.png", "prices.svg"):
@@ -82,6 +86,38 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
     assert "W1=" in first["out"]  # the 12 s search says which W1 it used
     # periods with a missing price are skipped for that type, and the output says so
     assert "skipped for bev" in first["out"]
+
+
+@pytest.mark.slow
+def test_every_number_of_the_claims_table_comes_from_study_json(first):
+    from signalfree.launch.analysis.prices import load_prices
+    from signalfree.launch.study.design import Setup
+
+    out = first["root"] / "out"
+    data = json.loads((out / "study.json").read_text())
+    table = claims_table((out / "report.md").read_text())
+    s = data["setup"]
+    setup = Setup(base=Params(), seeds=tuple(s["seeds"]), n=s["n"], rate=s["rate"],
+                  grids=s["grids"], prices=tuple(load_prices(None)), panels=tuple(s["panels"]),
+                  prices_path=s["prices"], quick=s["quick"])
+    rows = json.loads(json.dumps(claims.claim_rows(setup, data["tradeoff"], data["prices"],
+                                                   data["stats"]), allow_nan=True))
+    for again, stored, line in zip(rows, data["claims"], table[2:], strict=True):
+        for key in ("claim", "paper", "measured", "verdict", "note"):
+            assert again[key] == stored[key]
+            assert again[key].replace("|", "\\|") in line
+        for name, value in again["data"].items():  # the numbers the text is formatted from
+            assert stored["data"][name] == (None if isinstance(value, float)
+                                            and not math.isfinite(value) else value)
+    # and the gap of the first Oct 2022 row, by hand from the stored curves
+    row = data["claims"][1]["data"]
+    t = row["t_used"]
+    def cost(fleet, kind):
+        pts = sorted((p["mean_control_zone_s"], p["cost"]["2022-10"][kind])
+                     for p in data["tradeoff"]["curves"][fleet])
+        return aggregate.interp(pts, t)[0]
+    assert row["measured"] == pytest.approx(cost("shev", "soc") / cost("bev", "plain") - 1)
+    assert f"{100 * row['measured']:.0f} %" in table[3]
 
 
 @pytest.mark.slow
@@ -193,8 +229,8 @@ def test_cache_entry_of_another_run_is_rejected():
 
 
 def test_find_w1_interpolates_in_log_w1_and_falls_back_to_the_nearest_point():
-    curve = [{"w1": 1.0, "mean_travel_time_s": 14.0}, {"w1": 4.0, "mean_travel_time_s": 13.0},
-             {"w1": 16.0, "mean_travel_time_s": 11.0}]
+    curve = [{"w1": 1.0, "mean_control_zone_s": 14.0}, {"w1": 4.0, "mean_control_zone_s": 13.0},
+             {"w1": 16.0, "mean_control_zone_s": 11.0}]
     found = aggregate.find_w1(curve, 12.0)
     assert found["bracketed"] and found["w1"] == pytest.approx(8.0)  # halfway in log W1
     assert "W1=4" in found["note"] and "W1=16" in found["note"]
@@ -218,9 +254,12 @@ def test_gap_at_time_obeys_the_price_ratio_factor():
     p21, p22 = price(OCT_2021), price(OCT_2022)
 
     def curve(usage: list[tuple[float, float]], unit_price) -> list[dict]:
-        return [{"mean_travel_time_s": t, "cost": {
-            p.period: {"plain": u * unit_price(p), "soc": 1.2 * u * unit_price(p)}
-            for p in (p21, p22)}} for t, u in usage]
+        return [{"mean_control_zone_s": t, "seeds": [1], "seed_mean_control_zone_s": [t],
+                 "cost": {p.period: {"plain": u * unit_price(p), "soc": 1.2 * u * unit_price(p)}
+                          for p in (p21, p22)},
+                 "seed_cost": {p.period: {"plain": [u * unit_price(p)],
+                                          "soc": [1.2 * u * unit_price(p)]}
+                               for p in (p21, p22)}} for t, u in usage]
 
     trade = {"curves": {
         "shev": curve([(11.6, 0.010), (13.0, 0.008)], lambda p: p.petrol_p_per_l),
@@ -228,6 +267,10 @@ def test_gap_at_time_obeys_the_price_ratio_factor():
     g21 = claims.gap_at_time(trade, OCT_2021, 11.5)
     g22 = claims.gap_at_time(trade, OCT_2022, 11.5)
     assert g22["t_used"] == pytest.approx(11.6) and "outside" in g22["note"]
+    assert not g22["reached"] and g22["seed_soc"] == [pytest.approx(g22["soc"])]
+    verdict, distance = claims.gap_verdict(g22, 0.0)
+    assert distance == pytest.approx(g22["soc"]) and "pp from the paper" in verdict
+    assert "not reached" in verdict
     factor = shev_bev_ratio_factor(p21, p22)
     for kind in ("plain", "soc"):
         assert (1 + g22[kind]) / (1 + g21[kind]) == pytest.approx(factor)

@@ -1,16 +1,18 @@
 """Aggregation of run records: costs per period, (fleet, W1) points, curves, the W1 search.
 
 Plain Python (no numpy). A *point* (:func:`point_summary`) is one fleet at one W1 over every
-seed: mean travel time, mean delay and mean cost per CAV in each price period (plain and
-SOC-corrected, ``launch/analysis/cost.py``), with the periods that lack a price the fleet needs. A
-*trade-off* is ``{"curves": {fleet: [point, ...]}, "panels": [...], ...}`` (``studies.py``);
-:func:`trade_curve` reads one (travel time, cost) curve out of it.
+seed: mean travel time (ours, entry delay included), mean control-zone time (the paper's),
+mean entry delay and mean cost per CAV in each price period (plain and SOC-corrected,
+``launch/analysis/cost.py``), pooled and per seed, with the periods that lack a price the fleet
+needs. A *trade-off* is ``{"curves": {fleet: [point, ...]}, "panels": [...], ...}``
+(``studies.py``); :func:`trade_curve` reads one (time, cost) curve out of it, on the paper's
+control-zone time unless ``time`` says otherwise, and :func:`seed_curves` one per seed.
 
 Use::
 
     point = point_summary("bev", 4.0, records, setup, [setup.period("2022-10")])
     run_stats(records)                        # safety and solver statistics over runs
-    find_w1(trade["curves"]["bev"], 12.0)     # the W1 for a 12 s mean travel time
+    find_w1(trade["curves"]["bev"], 12.0)     # the W1 for a 12 s mean control-zone time
     interp(trade_curve(trade, "bev", "2022-10", "plain"), 12.0)   # (cost, time used, clamped)
 """
 
@@ -81,13 +83,20 @@ def run_stats(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _seed_cost(vehicles: Sequence[Mapping[str, Any]], point: PricePoint, setup: Setup,
+               fleet: str) -> tuple[float, float]:
+    rows = cost_rows(vehicles, point, setup.cost_model, setup.base)
+    return (fleet_mean_cost(rows)[fleet].mean_pence,
+            fleet_mean_cost(rows, "pence_total_soc_corrected")[fleet].mean_pence)
+
+
 def point_summary(fleet: str, w1: float, entries: Sequence[Mapping[str, Any]], setup: Setup,
                   periods: Iterable[PricePoint]) -> dict[str, Any]:
-    """One (fleet, W1) point: mean travel time and mean cost per CAV in each period."""
+    """One (fleet, W1) point: mean travel times and mean cost per CAV in each period, pooled
+    over every CAV of every seed and, for the seeds' spread, per seed (``seed_*``)."""
     vehicles = vehicle_rows(entries)
-    times = [v["travel_time_s"] for v in vehicles]
-    seed_means = [_mean([v["travel_time_s"] for v in e["vehicles"]]) for e in entries]
     cost: dict[str, Any] = {}
+    seed_cost: dict[str, Any] = {}
     skipped: list[str] = []
     for point in periods:
         if not priceable(fleet, point):
@@ -98,20 +107,50 @@ def point_summary(fleet: str, w1: float, entries: Sequence[Mapping[str, Any]], s
         soc = fleet_mean_cost(rows, "pence_total_soc_corrected")[fleet]
         cost[point.period] = {"plain": plain.mean_pence, "soc": soc.mean_pence,
                               "plain_std": plain.std_pence, "n_negative": plain.n_negative}
+        per_seed = [_seed_cost(e["vehicles"], point, setup, fleet) for e in entries]
+        seed_cost[point.period] = {"plain": [c for c, _ in per_seed],
+                                   "soc": [c for _, c in per_seed]}
     stats = run_stats(entries)
-    return {"fleet": fleet, "w1": w1, "seeds": [e["task"]["seed"] for e in entries],
-            "n_cavs": len(vehicles), "mean_travel_time_s": _mean(times),
-            "seed_mean_travel_time_s": seed_means,
-            "mean_delay_s": _mean([v["delay_s"] for v in vehicles]),
-            "cost": cost, "skipped_periods": skipped,
-            "violations": stats["violations"], "max_relax_gap": stats["max_relax_gap"]}
+    out = {"fleet": fleet, "w1": w1, "seeds": [e["task"]["seed"] for e in entries],
+           "n_cavs": len(vehicles)}
+    for key, field in TIME_FIELDS.items():
+        out[key] = _mean([v[field] for v in vehicles])
+        out[f"seed_{key}"] = [_mean([v[field] for v in e["vehicles"]]) for e in entries]
+    shev = [v for v in vehicles if v.get("soc_start") is not None]
+    out.update(mean_delta_soc=_mean([v["soc_end"] - v["soc_start"] for v in shev]),
+               cost=cost, seed_cost=seed_cost, skipped_periods=skipped,
+               violations=stats["violations"], max_relax_gap=stats["max_relax_gap"])
+    return out
 
 
-def trade_curve(trade: Mapping[str, Any], fleet: str, period: str, kind: str
-                ) -> list[tuple[float, float]]:
-    """(mean travel time, mean cost of ``kind``) of each trade-off point priced in ``period``."""
-    return [(p["mean_travel_time_s"], p["cost"][period][kind]) for p in trade["curves"][fleet]
+# The travel-time measures of a point: its key -> the vehicle record's field. Travel time is
+# ours (arrival to exit, entry delays included); control-zone time is the paper's (entry of the
+# control zone to exit, no entry delay); the paper's claims are judged on the paper's.
+TIME_FIELDS = {"mean_travel_time_s": "travel_time_s",
+               "mean_control_zone_s": "control_zone_s", "mean_delay_s": "delay_s"}
+PAPER_TIME = "mean_control_zone_s"  # what a claim's "≈ 11.5 s" and "≈ 12 s" are measured on
+OUR_TIME = "mean_travel_time_s"
+TIME_LABELS = {PAPER_TIME: "control-zone time (the paper's; no entry delay)",
+               OUR_TIME: "travel time (ours: arrival to exit, entry delay included)"}
+
+
+def trade_curve(trade: Mapping[str, Any], fleet: str, period: str, kind: str,
+                time: str = PAPER_TIME) -> list[tuple[float, float]]:
+    """(mean ``time``, mean cost of ``kind``) of each trade-off point priced in ``period``."""
+    return [(p[time], p["cost"][period][kind]) for p in trade["curves"][fleet]
             if period in p["cost"]]
+
+
+def seed_curves(trade: Mapping[str, Any], fleet: str, period: str, kind: str,
+                time: str = PAPER_TIME) -> dict[int, list[tuple[float, float]]]:
+    """Per seed, (its mean ``time``, its mean cost of ``kind``) of each trade-off point."""
+    out: dict[int, list[tuple[float, float]]] = {}
+    for p in trade["curves"][fleet]:
+        if period not in p.get("seed_cost", {}):
+            continue
+        for seed, t, c in zip(p["seeds"], p[f"seed_{time}"], p["seed_cost"][period][kind]):
+            out.setdefault(seed, []).append((t, c))
+    return out
 
 
 def x_span(curve: Sequence[tuple[float, float]]) -> tuple[float, float]:
@@ -143,13 +182,14 @@ def round_sig(x: float, digits: int = 3) -> float:
     return float(f"{x:.{digits}g}")
 
 
-def find_w1(curve: Sequence[Mapping[str, Any]], target_s: float) -> dict[str, Any]:
-    """The W1 whose mean travel time is ``target_s``, interpolated in log W1 on ``curve``.
+def find_w1(curve: Sequence[Mapping[str, Any]], target_s: float,
+            time: str = PAPER_TIME) -> dict[str, Any]:
+    """The W1 whose mean ``time`` is ``target_s``, interpolated in log W1 on ``curve``.
 
     Scans consecutive grid points (by W1) for the first pair that brackets the target. If none
     does, the grid point nearest to it, and the note says so.
     """
-    pts = sorted((p["w1"], p["mean_travel_time_s"]) for p in curve)
+    pts = sorted((p["w1"], p[time]) for p in curve)
     for (wa, ta), (wb, tb) in zip(pts, pts[1:]):
         if (ta - target_s) * (tb - target_s) <= 0 and ta != tb:
             f = (target_s - ta) / (tb - ta)

@@ -14,7 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Mapping
 
-from signalfree.launch.study.aggregate import trade_curve
+from signalfree.launch.study.aggregate import OUR_TIME, PAPER_TIME, TIME_LABELS, trade_curve
 from signalfree.launch.study.design import CLAIM_TIME_S, FLEET_LABELS, FLEETS, TARGET_TIME_S, Setup
 
 COLOURS = {"cv": "tab:red", "shev": "tab:green", "bev": "tab:blue"}
@@ -38,32 +38,37 @@ def _pyplot() -> Any:
 
 
 def plot_tradeoff(setup: Setup, trade: Mapping[str, Any], out: Path) -> list[Path]:
+    """One row per panel period; left against the paper's control-zone time, right against our
+    travel time (entry delays included), on the same cost axis."""
     plt = _pyplot()
     panels = trade["panels"]
-    fig, axes = plt.subplots(len(panels), 1, figsize=(7, 3.4 * len(panels)), sharex=True,
+    fig, axes = plt.subplots(len(panels), 2, figsize=(12, 3.6 * len(panels)), sharey="row",
                              squeeze=False)
-    for ax, period in zip(axes[:, 0], panels):
-        for fleet in FLEETS:
-            pts = sorted(trade_curve(trade, fleet, period, "plain"))
-            if not pts:
-                continue
-            ax.plot([x for x, _ in pts], [y for _, y in pts], "o-", color=COLOURS[fleet],
-                    label=f"all {FLEET_LABELS[fleet]}")
-            if fleet == "shev":
-                soc = sorted(trade_curve(trade, fleet, period, "soc"))
-                ax.plot([x for x, _ in soc], [y for _, y in soc], "s--", color=COLOURS[fleet],
-                        mfc="none", label="all sHEV, SOC-corrected")
-        for t in (CLAIM_TIME_S, TARGET_TIME_S):
-            ax.axvline(t, color="0.7", lw=0.8, ls=":")
+    for row, period in enumerate(panels):
         point = setup.period(period)
-        ax.set_title(f"{point.label} prices: petrol {point.petrol_p_per_l:g} p/L, electricity "
-                     f"{point.electricity_gbp_per_mwh:g} GBP/MWh ({point.kind})", fontsize=9)
-        ax.set_ylabel("mean cost [p per CAV]")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    axes[-1, 0].set_xlabel("mean travel time [s]")
-    fig.suptitle(f"Cost against travel time, W1 sweep ({len(setup.seeds)} seed(s), "
-                 f"{setup.n} CAVs, {setup.rate:g} veh/h per lane)", fontsize=10)
+        for col, time in enumerate((PAPER_TIME, OUR_TIME)):
+            ax = axes[row, col]
+            for fleet in FLEETS:
+                pts = sorted(trade_curve(trade, fleet, period, "plain", time))
+                if not pts:
+                    continue
+                ax.plot([x for x, _ in pts], [y for _, y in pts], "o-", color=COLOURS[fleet],
+                        label=f"all {FLEET_LABELS[fleet]}")
+                if fleet == "shev":
+                    soc = sorted(trade_curve(trade, fleet, period, "soc", time))
+                    ax.plot([x for x, _ in soc], [y for _, y in soc], "s--",
+                            color=COLOURS[fleet], mfc="none", label="all sHEV, SOC-corrected")
+            for t in (CLAIM_TIME_S, TARGET_TIME_S):
+                ax.axvline(t, color="0.7", lw=0.8, ls=":")
+            ax.set_title(f"{point.label} ({point.kind}): petrol {point.petrol_p_per_l:g} p/L, "
+                         f"electricity {point.electricity_gbp_per_mwh:g} GBP/MWh", fontsize=9)
+            ax.grid(alpha=0.3)
+            if col == 0:
+                ax.set_ylabel("mean cost [p per CAV]")
+                ax.legend(fontsize=8)
+            ax.set_xlabel(f"mean {TIME_LABELS[time]} [s]", fontsize=8)
+    fig.suptitle(f"Cost against time, W1 sweep ({len(setup.seeds)} seed(s), {setup.n} CAVs, "
+                 f"{setup.rate:g} veh/h per lane)", fontsize=10)
     fig.tight_layout()
     paths = _save(fig, out, "tradeoff")
     plt.close(fig)
@@ -111,17 +116,23 @@ def plot_prices(setup: Setup, prices: Mapping[str, Any], out: Path) -> list[Path
                 bottom.text(bx, 0, "n/a", rotation=90, ha="center", va="bottom", fontsize=7,
                             color=COLOURS[fleet])
                 continue
-            bottom.bar(bx, c[kind], width, color=COLOURS[fleet],
-                       label=None if labelled else label, **style)
+            approx = s["kind"] == "approximation"
+            bar_style = dict(style, alpha=style.get("alpha", 1.0) * (0.35 if approx else 1.0))
+            bottom.bar(bx, c[kind], width, color=COLOURS[fleet], edgecolor=COLOURS[fleet],
+                       label=None if labelled else label, **bar_style)
+            if approx:  # an approximated price: the bar is pale and marked
+                bottom.text(bx, c[kind], "≈", ha="center", va="bottom", fontsize=8)
             labelled = True
     lo, hi = bottom.get_ylim()
     bottom.set_ylim(lo, hi + 0.2 * (hi - lo))  # room for the legend above the bars
     bottom.legend(fontsize=8, ncol=len(bars), loc="upper center")
     search = prices["search"]
-    bottom.set_title("Mean cost per CAV at ≈12 s mean travel time ("
+    bottom.set_title("Mean cost per CAV at ≈12 s mean control-zone time (control zone / with "
+                     "entry delay: "
                      + ", ".join(f"{FLEET_LABELS[f]} W1={search[f]['w1']:g}: "
-                                 f"{search[f]['mean_travel_time_s']:.2f} s" for f in FLEETS)
-                     + ")", fontsize=9)
+                                 f"{search[f][PAPER_TIME]:.2f} / {search[f][OUR_TIME]:.2f} s"
+                                 for f in FLEETS)
+                     + "; pale, ≈: approximated price)", fontsize=8)
     bottom.set_ylabel("mean cost [p per CAV]")
     bottom.axhline(0, color="0.3", lw=0.6)
     bottom.grid(alpha=0.3, axis="y")

@@ -14,38 +14,42 @@ Use::
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from signalfree.launch.analysis.cost import shev_bev_ratio_factor
 from signalfree.launch.analysis.prices import OCT_2021, OCT_2022, Q4_2021
 from signalfree.common.version import __version__
-from signalfree.launch.study.aggregate import needs, x_span
+from signalfree.launch.study.aggregate import OUR_TIME, PAPER_TIME, needs, x_span
 from signalfree.launch.study.cache import RunStore
-from signalfree.launch.study.claims import GAP_TOLERANCE, pct
+from signalfree.launch.study.claims import GAP_TOLERANCE, MEASURE, MEASURE_LABEL, pct
 from signalfree.launch.study.design import (CLAIM_TIME_S, FLEET_LABELS, FLEETS, TARGET_TIME_S,
                                             Setup)
 
 
 def format_tradeoff(trade: Mapping[str, Any]) -> str:
     lines = ["trade-off (mean over all CAVs of all seeds):",
-             "  fleet    W1  travel [s]  " + "  ".join(
-                 f"{p} plain / SOC [p]" for p in trade["panels"]) + "  violations"]
+             "  fleet    W1  CZ / travel [s]  " + "  ".join(
+                 f"{p} plain / SOC [p]" for p in trade["panels"]) + "  violations",
+             "  (time: control-zone (the paper's) / travel (ours, entry delay included))"]
     for fleet in FLEETS:
         for p in trade["curves"][fleet]:
             costs = "  ".join(
                 f"{p['cost'][per]['plain']:7.3f} / {p['cost'][per]['soc']:7.3f}    "
                 if per in p["cost"] else f"{'n/a':>21}    " for per in trade["panels"])
-            lines.append(f"  {fleet:4} {p['w1']:6g}  {p['mean_travel_time_s']:10.2f}  {costs}"
+            lines.append(f"  {fleet:4} {p['w1']:6g}  {p[PAPER_TIME]:5.2f} / {p[OUR_TIME]:5.2f}  "
+                         f"{costs}"
                          f"  {p['violations']}")
     return "\n".join(lines)
 
 
 def format_prices(prices: Mapping[str, Any]) -> str:
-    lines = [f"W1 for a {prices['target_time_s']:g} s mean travel time:"]
+    lines = [f"W1 for a {prices['target_time_s']:g} s mean control-zone time:"]
     for f in FLEETS:
         s = prices["search"][f]
-        lines.append(f"  {f:4}  W1={s['w1']:g} -> {s['mean_travel_time_s']:.2f} s ({s['note']})")
+        lines.append(f"  {f:4}  W1={s['w1']:g} -> {s[PAPER_TIME]:.2f} s control zone, "
+                     f"{s[OUR_TIME]:.2f} s travel ({s['note']})")
     lines.append("mean cost per CAV [p] (sHEV: plain / SOC-corrected):")
     for s in prices["series"]:
         per = s["period"]
@@ -83,6 +87,14 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         "fleets against CV and BEV fleets as UK electricity prices rose from 2021 to 2022. "
         "Written by `signalfree study report`; `docs/study.md` explains every step.",
         "",
+        "**How this report measures.** Every verdict on a cost uses one measure, the "
+        f"{MEASURE_LABEL} sHEV cost (the fuel a trip burnt plus the fuel that puts back the "
+        "charge it borrowed, `docs/costs.md`); the plain fuel cost is shown beside it and never "
+        "decides a verdict. Times come in two measures: the paper's **control-zone time** "
+        "(entry of the control zone to exit, no entry delay), on which the paper's claims are "
+        "judged, and our **travel time** (arrival to exit, the entry delay included); every "
+        "travel-time figure and table gives both.",
+        "",
         "## Setup",
         "",
         f"- Software version {__version__}; "
@@ -105,20 +117,26 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         "",
         "![Trade-off](tradeoff.png)",
         "",
-        "Fig. 3 analogue: mean cost per CAV against mean travel time, one curve per fleet "
-        "(sHEV dashed: SOC-corrected). Dotted lines at 11.5 s and 12 s. "
+        "Fig. 3 analogue: mean cost per CAV against mean time, one curve per fleet (sHEV "
+        "dashed: SOC-corrected); left against the paper's control-zone time, right against our "
+        "travel time with the entry delays. Dotted lines at 11.5 s and 12 s. "
         "[SVG](tradeoff.svg)",
         "",
         "![Prices](prices.png)",
         "",
         "Fig. 4 analogue: top, the price series by kind; bottom, the mean cost per CAV at "
-        "≈12 s mean travel time in every period. [SVG](prices.svg)",
+        "≈12 s mean control-zone time in every period (bars of a period with an approximated "
+        "price are pale and marked ≈). [SVG](prices.svg)",
         "",
         "## The paper's claims beside ours",
         "",
-        "A cost gap is (cost_sHEV − cost_BEV) / cost_BEV, with the plain sHEV fuel cost and "
-        "with the SOC-corrected one (`launch/analysis/cost.mean_cost_gap`). A gap agrees within "
-        f"{100 * GAP_TOLERANCE:.0f} percentage points.",
+        "A cost gap is (cost_sHEV − cost_BEV) / cost_BEV (`launch/analysis/cost.mean_cost_gap`), "
+        f"judged on the {MEASURE_LABEL} sHEV cost only; it agrees within "
+        f"{100 * GAP_TOLERANCE:.0f} percentage points (pp) of the paper's, and every verdict says "
+        "how far it is. Each gap is read on the trade-off curves at the control-zone time its "
+        "claim names (interpolated between W1 grid points; ± is the standard deviation of the "
+        "same reading on each seed's own curves); where no W1 reaches that time, at the "
+        "nearest time both fleets reach, and the row says so.",
         "",
         "| Claim | Paper | Measured here | Verdict | Note |",
         "|---|---|---|---|---|",
@@ -127,10 +145,12 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         lines.append("| " + " | ".join(_md_escape(r[k]) for k in
                                         ("claim", "paper", "measured", "verdict", "note")) + " |")
     lines += ["", "## The 12 s operating point (Fig. 4)", "",
-              "| Fleet | W1 | Mean travel time | How W1 was found |", "|---|---|---|---|"]
+              "| Fleet | W1 | Control-zone time (paper's) | Entry delay | Travel time (ours) | "
+              "How W1 was found |", "|---|---|---|---|---|---|"]
     for f in FLEETS:
         s = prices["search"][f]
-        lines.append(f"| {FLEET_LABELS[f]} | {s['w1']:g} | {s['mean_travel_time_s']:.2f} s | "
+        lines.append(f"| {FLEET_LABELS[f]} | {s['w1']:g} | {s[PAPER_TIME]:.2f} s | "
+                     f"{s['mean_delay_s']:.2f} s | {s[OUR_TIME]:.2f} s | "
                      f"{_md_escape(s['note'])} |")
     lines += ["", "| Period | Kind | Petrol p/L | Electricity GBP/MWh | CV p | sHEV p | "
               "sHEV SOC-corr. p | BEV p | Gap plain | Gap SOC-corr. |",
@@ -168,6 +188,53 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
     return path
 
 
+def _time_ranges(setup: Setup, trade: Mapping[str, Any]) -> str:
+    span = {f: {t: x_span([(p[t], 0.0) for p in trade["curves"][f]]) for t in (PAPER_TIME,
+                                                                                OUR_TIME)}
+            for f in FLEETS}
+    delay = {f: [p["mean_delay_s"] for p in trade["curves"][f]] for f in FLEETS}
+    text = ("- **Times reached.** Mean control-zone times (the paper's measure) the W1 sweep "
+            "reaches: " + "; ".join(
+                f"{FLEET_LABELS[f]} {span[f][PAPER_TIME][0]:.2f}–{span[f][PAPER_TIME][1]:.2f} s"
+                for f in FLEETS)
+            + "; with the entry delays (our travel time): " + "; ".join(
+                f"{FLEET_LABELS[f]} {span[f][OUR_TIME][0]:.2f}–{span[f][OUR_TIME][1]:.2f} s"
+                for f in FLEETS)
+            + " (mean entry delay per CAV " + "; ".join(
+                f"{FLEET_LABELS[f]} {min(delay[f]):.2f}–{max(delay[f]):.2f} s" for f in FLEETS)
+            + f"). The traction limit a_max = {setup.base.road.a_max_mps2:g} m/s² (the paper "
+            f"states none) and the time gap t_δ = {setup.base.road.t_delta_s:g} s bound how fast "
+            "a fleet can go (see the sensitivity below).")
+    for t_claim in (CLAIM_TIME_S, TARGET_TIME_S):
+        slow = [FLEET_LABELS[f] for f in FLEETS if span[f][PAPER_TIME][0] > t_claim]
+        if slow:
+            text += (f" No W1 brings the {', '.join(slow)} to {t_claim:g} s: a claim at that "
+                     "time is read at the nearest time both fleets reach.")
+    return text
+
+
+def _soc_deficit(setup: Setup, prices: Mapping[str, Any], g: Mapping[str, float]) -> str:
+    """Why the plain sHEV cost is low: where eq. 27's quadratic W4 term settles."""
+    from signalfree.common.models import shev_a_soc_per_j
+
+    base = setup.base
+    lam_g = base.shev.fuel_g_per_kj / 1e3 / abs(shev_a_soc_per_j(base))  # g per unit SOC
+    w = base.weights
+    predicted = -w.fuel_per_g * lam_g / (2 * w.soc_dev) if w.soc_dev > 0 else math.nan
+    measured = prices["points"]["shev"].get("mean_delta_soc", math.nan)
+    return (
+        "- **The sHEV's battery.** Its trips end below their initial SOC: mean ΔSOC "
+        f"{measured:+.4f} at ≈12 s, so the plain fuel cost counts that charge as free (Oct 2022 "
+        f"gap {pct(g['plain'])} plain against {pct(g[MEASURE])} {MEASURE_LABEL}). The deficit "
+        "is where eq. 27's quadratic term itself settles: fuel saved by drawing ΔSOC is "
+        "λ·|ΔSOC| with λ = α_PS/|a_SOC| "
+        f"= {lam_g:.0f} g per unit SOC, and W3·λ·ΔSOC + W4·ΔSOC² is least at ΔSOC = −W3·λ/(2·W4) "
+        f"= {predicted:+.4f} at W4 = {w.soc_dev:g} (`weights.soc_reference = \"trip\"`, so the "
+        "square counts from the trip's initial SOC); the rest is the SOC fit's charging bias "
+        "(eq. 15 against the pack, `docs/models.md` §2.5). A larger W4 shrinks the deficit only "
+        "as 1/W4; the SOC-corrected cost charges it, and is the measure of every verdict.")
+
+
 def _discussion(setup: Setup, trade: Mapping[str, Any], prices: Mapping[str, Any]) -> list[str]:
     out = []
     have = all(setup.has_period(p) for p in (OCT_2021, OCT_2022, Q4_2021))
@@ -185,45 +252,14 @@ def _discussion(setup: Setup, trade: Mapping[str, Any], prices: Mapping[str, Any
             "most the ratio between periods can agree.")
         g = prices["gaps"].get(OCT_2022)
         if g:
-            for kind, name in (("plain", "plain"), ("soc", "SOC-corrected")):
-                near = ("the 11.5 s claim (0 %)" if abs(g[kind]) < abs(g[kind] - 0.30)
-                        else "the 12 s claim (30 %)")
-                out.append(f"- At ≈12 s our Oct 2022 gap, {name}, is {pct(g[kind])}: nearer "
-                           f"{near} of the two Oct 2022 claims.")
-    span = {f: x_span([(p["mean_travel_time_s"], 0.0) for p in trade["curves"][f]])
-            for f in FLEETS}
-    fastest = max(lo for lo, _ in span.values())  # the fastest time every fleet reaches
-    text = ("- **Travel-time ranges.** Mean travel times the W1 sweep reaches: "
-            + "; ".join(f"{FLEET_LABELS[f]} {lo:.2f}–{hi:.2f} s" for f, (lo, hi) in span.items())
-            + f". The traction limit a_max = {setup.base.road.a_max_mps2:g} m/s² (the paper "
-            "states none) and the traffic's own delays bound how fast a fleet can go.")
-    if fastest > CLAIM_TIME_S:
-        text += (f" Not every fleet reaches the paper's {CLAIM_TIME_S:g} s (one fleet's fastest "
-                 f"mean is {fastest:.2f} s), so the {CLAIM_TIME_S:g} s rows are compared at the "
-                 "nearest time both the sHEV and the BEV reach.")
-    for f in FLEETS:
-        lo, hi = span[f]
-        if not lo <= TARGET_TIME_S <= hi:
-            text += (f" The {FLEET_LABELS[f]} never reaches {TARGET_TIME_S:g} s "
-                     f"({lo:.2f}–{hi:.2f} s): its ≈12 s point is its nearest grid point.")
-    out.append(text)
+            near = ("the 11.5 s claim (0 %)" if abs(g[MEASURE]) < abs(g[MEASURE] - 0.30)
+                    else "the 12 s claim (30 %)")
+            out.append(f"- At ≈12 s our Oct 2022 gap ({MEASURE_LABEL}) is {pct(g[MEASURE])}: "
+                       f"nearer {near} of the two Oct 2022 claims.")
+    out.append(_time_ranges(setup, trade))
     g = prices["gaps"].get(OCT_2022)
-    shev_span = span["shev"][1] - span["shev"][0]
-    others = min(span[f][1] - span[f][0] for f in ("cv", "bev"))
-    if g and g["soc"] > g["plain"] + 0.2:
-        out.append(
-            "- **The sHEV's battery.** Its objective counts the SOC deviation from the trip's "
-            "initial SOC (`weights.soc_reference = \"trip\"`, `docs/models.md` §8), yet its "
-            "trips still end below that SOC (a receding horizon keeps planning to win the "
-            "charge back at its end), so the plain fuel cost counts that energy as free: at "
-            "≈12 s the Oct 2022 gap is "
-            f"{pct(g['plain'])} plain against {pct(g['soc'])} SOC-corrected. "
-            "The SOC-corrected cost charges the fuel that puts the charge back and is the "
-            "fairer comparison with the BEV. With eq. 27 as printed (`soc_reference = "
-            "\"horizon\"`) the drain is about four times larger."
-            + (f" The sHEV also slows down less than the others when W1 falls (its curve spans "
-               f"{shev_span:.2f} s against at least {others:.2f} s for CV and BEV)."
-               if shev_span < 0.5 * others else ""))
+    if g:
+        out.append(_soc_deficit(setup, prices, g))
     out.append("- **Coefficients.** The CV (Willans line) and BEV (P_b = P_m + β P_m²) "
                "coefficients and the BEV charging efficiency are our documented choices "
                "(`docs/costs.md`, `common/params.py`), not the paper's, which it does not "

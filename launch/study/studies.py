@@ -9,7 +9,8 @@ output JSON.
 Use::
 
     trade = tradeoff(setup, store)               # every fleet over its W1 grid, every seed
-    prices = prices_study(setup, store, trade)   # each fleet at ≈12 s, in every price period
+    prices = prices_study(setup, store, trade)   # each fleet at ≈12 s (control-zone time),
+                                                 # in every price period
 """
 
 from __future__ import annotations
@@ -17,18 +18,19 @@ from __future__ import annotations
 from typing import Any, Mapping
 
 from signalfree.launch.analysis.cost import fleet_mean_cost, mean_cost_gap
-from signalfree.launch.study.aggregate import (cost_rows, find_w1, point_summary, priceable,
-                                               run_stats, vehicle_rows)
+from signalfree.launch.study.aggregate import (TIME_FIELDS, cost_rows, find_w1, point_summary,
+                                               priceable, run_stats, vehicle_rows)
 from signalfree.launch.study.cache import RunStore
 from signalfree.launch.study.design import FLEETS, TARGET_TIME_S, Setup
 
 
 def tradeoff(setup: Setup, store: RunStore) -> dict[str, Any]:
-    """Fig. 3: one point per (fleet, W1 of its grid), priced in the setup's panel periods."""
+    """Fig. 3: one point per (fleet, W1 of its grid), priced in every period of the series (the
+    figure draws the panel periods)."""
     tasks = [t for f in FLEETS for w in setup.grids[f] for t in setup.tasks(f, w)]
     store.run(tasks, desc="tradeoff")
     store.check_failures()
-    periods = [setup.period(p) for p in setup.panels]
+    periods = list(setup.prices)  # every period: the claims read the curves in each
     curves: dict[str, list[dict[str, Any]]] = {}
     entries_all = []
     for fleet in FLEETS:
@@ -41,7 +43,8 @@ def tradeoff(setup: Setup, store: RunStore) -> dict[str, Any]:
 
 
 def prices_study(setup: Setup, store: RunStore, trade: Mapping[str, Any]) -> dict[str, Any]:
-    """Fig. 4: per fleet the W1 of a 12 s mean travel time on ``trade``, run and priced in every
+    """Fig. 4: per fleet the W1 of a 12 s mean control-zone time (the paper's measure) on
+    ``trade``, run and priced in every
     period of the series, with the sHEV–BEV gap wherever both are priced."""
     search = {f: find_w1(trade["curves"][f], TARGET_TIME_S) for f in FLEETS}
     store.run([t for f in FLEETS for t in setup.tasks(f, search[f]["w1"])], desc="prices")
@@ -54,7 +57,8 @@ def prices_study(setup: Setup, store: RunStore, trade: Mapping[str, Any]) -> dic
         by_fleet[f] = entries
         entries_all += entries
         points[f] = point_summary(f, search[f]["w1"], entries, setup, setup.prices)
-        search[f]["mean_travel_time_s"] = points[f]["mean_travel_time_s"]
+        for key in TIME_FIELDS:
+            search[f][key] = points[f][key]
     skipped = {f: points[f]["skipped_periods"] for f in FLEETS if points[f]["skipped_periods"]}
     gaps: dict[str, dict[str, float]] = {}
     for point in setup.prices:
