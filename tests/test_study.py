@@ -74,6 +74,10 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
         assert re.search(r"(agrees|differs): [+-]\d+ pp from the paper", row), row
     assert "violation(s) over" in text and "max relaxation gap" in text  # the safety line
     assert "0.718" in text and "0.750" in text  # why the two gap claims cannot both hold
+    sens = text[text.index("## Sensitivity"):].split("\n## ")[0]
+    for needle in ("a_max_mps2 = 6.5", "t_delta_s = 0.5", "(base)", "Gap 12 s, 2021 Q4"):
+        assert needle in sens, needle
+    assert "This report took" in text and "min of wall time" in text
     for name in ("tradeoff.png", "tradeoff.svg", "prices.png", "prices.svg"):
         path = out / name
         assert path.stat().st_size > 1000, name
@@ -83,6 +87,12 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
     data = json.loads((out / "study.json").read_text())
     assert set(data["tradeoff"]["curves"]) == {"cv", "shev", "bev"}
     assert {"2021-10", "2022-10"} <= set(data["prices"]["gaps"])
+    rows = data["sensitivity"]["rows"]
+    assert [(r["parameter"], r["value"]) for r in rows] == [
+        ("road.a_max_mps2", 3.0), ("road.a_max_mps2", 4.5), ("road.a_max_mps2", 6.5),
+        ("road.t_delta_s", 0.5), ("road.t_delta_s", 1.0), ("road.t_delta_s", 1.5)]
+    fastest = [r["fastest"]["shev"]["mean_control_zone_s"] for r in rows[:3]]
+    assert fastest[0] > fastest[1] > fastest[2]  # a higher traction limit is faster
     assert "W1=" in first["out"]  # the 12 s search says which W1 it used
     # periods with a missing price are skipped for that type, and the output says so
     assert "skipped for bev" in first["out"]

@@ -9,7 +9,8 @@ Three subcommands, all over the same cached runs (``docs/study.md``):
   (Oct 2021, Oct 2022), the sHEV with its plain and its SOC-corrected cost.
 - ``prices`` (Fig. 4): per fleet, the W1 that gives a 12 s mean travel time (interpolated on
   that fleet's trade-off, then run), priced in every period of the price series.
-- ``report -o DIR``: both, and ``DIR/report.md`` with the paper's claims beside ours.
+- ``report -o DIR``: both, the sensitivity to a_max and t_δ, and ``DIR/report.md`` with the
+  paper's claims beside ours.
 
 Every finished run is a JSON file in the cache directory (default ``.signalfree-cache/study``)
 named by a hash of (fleet, seed, n, rate, the full Params dict, the software version), so an
@@ -34,7 +35,8 @@ The modules, in the order the data flows:
 - ``cache``: ``RunStore``, the runs read from or written to the cache directory;
 - ``aggregate``: records to costs per period, (fleet, W1) points, curves, the W1 search;
 - ``studies``: ``tradeoff`` and ``prices_study``, the runs each needs and its result;
-- ``claims``: the paper's claims beside the measured values;
+- ``claims``: the paper's claims beside the measured values, on one measure (SOC-corrected);
+- ``sensitivity``: the gap claims over a_max and t_δ (short W1 grid, three seeds);
 - ``figures``: the two figures;
 - ``report``: the stdout tables and ``report.md``;
 - ``cli``: the arguments and the command (``add_arguments`` and ``command``, re-exported here

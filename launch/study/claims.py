@@ -71,7 +71,7 @@ def gap_at_time(trade: Mapping[str, Any], period: str, t_s: float,
     else:
         note = "the sHEV and BEV curves do not overlap in time; each at its nearest point"
     cost_bev, _, _ = interp(bev, t_used)
-    out: dict[str, Any] = {"t_target": t_s, "t_used": t_used, "reached": t_used == t_s,
+    out: dict[str, Any] = {"t_target": t_s, "t_used": t_used, "reached": lo <= t_s <= hi,
                            "span": [lo, hi], "note": note, "bev": cost_bev, "time": time}
     for kind in ("plain", "soc"):
         c, _, _ = interp(trade_curve(trade, "shev", period, kind, time), t_used)

@@ -18,7 +18,9 @@ import argparse
 import json
 import math
 import os
+import platform
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +35,7 @@ from signalfree.launch.study.design import (FLEETS, GRIDS, N_CAVS, PANELS, QUICK
                                             Setup)
 from signalfree.launch.study.figures import plot_prices, plot_tradeoff
 from signalfree.launch.study.report import format_prices, format_tradeoff, write_report
+from signalfree.launch.study.sensitivity import sensitivity
 from signalfree.launch.study.studies import prices_study, tradeoff
 
 DEFAULT_CACHE = Path(".signalfree-cache") / "study"
@@ -134,9 +137,11 @@ def command(args: argparse.Namespace) -> int:
     setup = build_setup(args)  # every input is checked before the first run
     store = RunStore(args.cache, jobs=args.jobs, progress=not args.no_progress)
     out: Path = args.out
+    started = time.perf_counter()
     try:
         trade = tradeoff(setup, store)
         prices = prices_study(setup, store, trade) if args.what != "tradeoff" else None
+        sens = sensitivity(setup, store) if args.what == "report" else None
     finally:
         print(store.summary_line(), file=sys.stderr)
     stats = run_stats(list(store.entries.values()))
@@ -153,10 +158,15 @@ def command(args: argparse.Namespace) -> int:
         results["prices"] = prices
         print(format_prices(prices))
         plot_prices(setup, prices, out)
-    if args.what == "report" and prices is not None:
+    if args.what == "report" and prices is not None and sens is not None:
         rows = claim_rows(setup, trade, prices, stats)
         results["claims"] = rows
-        print(f"report: {write_report(setup, store, trade, prices, stats, rows, out)}")
+        results["sensitivity"] = sens
+        elapsed = {"wall_s": time.perf_counter() - started, "cpu_count": os.cpu_count(),
+                   "jobs": args.jobs, "platform": platform.platform(),
+                   "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
+        results["elapsed"] = elapsed
+        print(f"report: {write_report(setup, store, trade, prices, stats, rows, out, sens, elapsed)}")
     _write_json(out / f"{'study' if args.what == 'report' else args.what}.json", results)
     print(f"safety: {stats['violations']} violation(s) in {stats['runs']} runs; max relaxation "
           f"gap {stats['max_relax_gap']:.2e}")

@@ -24,6 +24,7 @@ from signalfree.common.version import __version__
 from signalfree.launch.study.aggregate import OUR_TIME, PAPER_TIME, needs, x_span
 from signalfree.launch.study.cache import RunStore
 from signalfree.launch.study.claims import GAP_TOLERANCE, MEASURE, MEASURE_LABEL, pct
+from signalfree.launch.study.sensitivity import CLAIMS as SENS_CLAIMS
 from signalfree.launch.study.design import (CLAIM_TIME_S, FLEET_LABELS, FLEETS, TARGET_TIME_S,
                                             Setup)
 
@@ -77,7 +78,9 @@ def _md_escape(text: str) -> str:
 
 def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
                  prices: Mapping[str, Any], stats: Mapping[str, Any],
-                 rows: Sequence[Mapping[str, str]], out: Path) -> Path:
+                 rows: Sequence[Mapping[str, str]], out: Path,
+                 sens: Mapping[str, Any] | None = None,
+                 elapsed: Mapping[str, Any] | None = None) -> Path:
     """``out/report.md``: setup, figures, the claims table, the 12 s point, safety, discussion."""
     w = setup.base.weights
     lines = [
@@ -111,7 +114,12 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         "`launch/analysis/cost.py` defaults (`docs/costs.md`).",
         f"- Runs: {stats['runs']} ({store.cached} read from the cache, {store.computed} computed "
         f"now); {stats['cav_steps']} CAV-steps, {stats['cpu_ms_per_cav_step']:.1f} ms of CPU per "
-        "CAV-step (measured in the runs themselves).",
+        "CAV-step (measured in the runs themselves)."
+        + ("" if elapsed is None else
+           f" This report took {elapsed['wall_s'] / 60:.1f} min of wall time with "
+           f"--jobs {elapsed['jobs']} on {elapsed['cpu_count']} cores ({elapsed['platform']}; "
+           f"1-min load average {elapsed['load_avg_1min']:.1f} at the end, other work "
+           "included)."),
         "",
         "## Figures",
         "",
@@ -182,10 +190,62 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
               f"{stats['incomplete']}."]
     if stats["unsafe"]:
         lines += [""] + [f"- {_md_escape(u)}" for u in stats["unsafe"][:20]]
+    if sens is not None:
+        lines += ["", "## Sensitivity: the traction limit a_max and the time gap t_δ", ""]
+        lines += _sensitivity(setup, sens)
     lines += ["", "## Where we agree, where not, and why", ""] + _discussion(setup, trade, prices)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
+
+
+def _sensitivity(setup: Setup, sens: Mapping[str, Any]) -> list[str]:
+    """The a_max / t_δ table: fastest times, delays, and each gap claim (SOC-corrected)."""
+    labels = [c[0] for c in SENS_CLAIMS]
+    out = [f"sHEV and BEV over W1 {', '.join(f'{w:g}' for w in sens['w1_grid'])} and seeds "
+           f"{', '.join(map(str, sens['seeds']))}, one parameter changed at a time (the base "
+           "row of each is run on the same grid). Times: fastest mean control-zone time "
+           "(the paper's) / travel time (ours); delay: mean entry delay per CAV at the largest "
+           "W1. Gaps: SOC-corrected, read at the claim's control-zone time (± over seeds), "
+           "with the distance from the paper in pp; *: not reached, read at the nearest time "
+           "both fleets reach.", "",
+           "| Setting | sHEV fastest | BEV fastest | Delay sHEV / BEV | "
+           + " | ".join(f"Gap {x}" for x in labels) + " |",
+           "|---|---|---|---|" + "---|" * len(labels)]
+    for r in sens["rows"]:
+        f = r["fastest"]
+        cells = []
+        for label in labels:
+            g = r["gaps"].get(label)
+            if g is None:
+                cells.append("—")
+                continue
+            sd = "" if g["sd"] is None or not math.isfinite(g["sd"]) else f" ± {100 * g['sd']:.0f}"
+            cells.append(f"{pct(g['gap'])}{sd} ({100 * g['distance']:+.0f} pp)"
+                         + ("" if g["reached"] else f"* at {g['t_used']:.2f} s"))
+        name = r["parameter"].split(".")[1]
+        out.append(f"| {name} = {r['value']:g}{' (base)' if r['base'] else ''} | "
+                   f"{f['shev'][PAPER_TIME]:.2f} / {f['shev'][OUR_TIME]:.2f} s | "
+                   f"{f['bev'][PAPER_TIME]:.2f} / {f['bev'][OUR_TIME]:.2f} s | "
+                   f"{r['delay_at_max_w1']['shev']:.2f} / {r['delay_at_max_w1']['bev']:.2f} s | "
+                   + " | ".join(cells) + " |")
+    amax = [r for r in sens["rows"] if r["parameter"] == "road.a_max_mps2"]
+    if amax:
+        best = min(amax, key=lambda r: max(r["fastest"][x][PAPER_TIME] for x in ("shev", "bev")))
+        t_best = max(best["fastest"][x][PAPER_TIME] for x in ("shev", "bev"))
+        out += ["", f"The fastest control-zone time both fleets reach is {t_best:.2f} s, at "
+                f"a_max = {best['value']:g} m/s². "
+                + (f"{CLAIM_TIME_S:g} s is out of reach at every a_max swept: it would take a "
+                   "faster fleet than the traction limit (up to the 6.5 m/s² tyre limit) and "
+                   "this traffic allow, i.e. less waiting behind and beside other CAVs (a "
+                   "smaller t_δ, or lighter traffic)." if t_best > CLAIM_TIME_S else
+                   f"{CLAIM_TIME_S:g} s is reached.")
+                + f" The default stays a_max = {setup.base.road.a_max_mps2:g} m/s² (0.31 g, "
+                "the mean acceleration of a car reaching 100 km/h in about 9 s, "
+                "`docs/models.md` §2.3): a larger value is a sensitivity, not a better "
+                "reading of the paper, which states none; the table shows how much of each "
+                "verdict rests on it."]
+    return out
 
 
 def _time_ranges(setup: Setup, trade: Mapping[str, Any]) -> str:

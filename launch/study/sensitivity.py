@@ -1,0 +1,91 @@
+"""Sensitivity of the gap claims to the two road choices that bound how fast a fleet can go:
+the traction limit a_max (``road.a_max_mps2``) and the time gap t_δ (``road.t_delta_s``).
+
+For each value of :data:`SETTINGS` the sHEV and the BEV are run over a short W1 grid
+(:data:`W1_GRID`) and a few seeds (:data:`SEEDS`), everything else at the study's base; each
+setting's two curves are read like the main trade-off (``claims.gap_at_time``: at the
+control-zone time a claim names, SOC-corrected, with the seeds' spread). The base value of each
+parameter is run on the same short grid, so a row compares like with like (its runs are the
+main trade-off's where the grids share a point, read from the cache).
+
+Use::
+
+    sens = sensitivity(setup, store)   # {"rows": [...], "w1_grid": [...], "seeds": [...]}
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from signalfree.launch.analysis.prices import OCT_2021, OCT_2022, Q4_2021
+from signalfree.launch.study.aggregate import (OUR_TIME, PAPER_TIME, point_summary, run_stats,
+                                               x_span)
+from signalfree.launch.study.cache import RunStore
+from signalfree.launch.study.claims import MEASURE, gap_at_time
+from signalfree.launch.study.design import CLAIM_TIME_S, TARGET_TIME_S, Setup
+from signalfree.launch.study.tasks import make_task
+
+# (group, key) -> the values swept (the base value among them)
+SETTINGS: dict[tuple[str, str], tuple[float, ...]] = {
+    ("road", "a_max_mps2"): (3.0, 4.5, 6.5),  # 0.31 g (default) … the tyre limit |a_min|
+    ("road", "t_delta_s"): (0.5, 1.0, 1.5),
+}
+FLEETS = ("shev", "bev")  # the gap claims
+W1_GRID = (2.0, 8.0, 32.0)  # points of the main sHEV and BEV grids
+SEEDS = (1, 2, 3)
+QUICK_W1_GRID = (32.0,)
+# the gap claims: (label, period, control-zone time, the paper's gap)
+CLAIMS = (("11.5 s, Oct 2022", OCT_2022, CLAIM_TIME_S, 0.0),
+          ("11.5 s, Oct 2021", OCT_2021, CLAIM_TIME_S, 0.53),
+          ("12 s, 2021 Q4", Q4_2021, TARGET_TIME_S, 0.83),
+          ("12 s, Oct 2022", OCT_2022, TARGET_TIME_S, 0.30))
+
+
+def _grid(setup: Setup) -> tuple[tuple[float, ...], tuple[int, ...]]:
+    if setup.quick:
+        return QUICK_W1_GRID, setup.seeds
+    return W1_GRID, tuple(s for s in SEEDS if s in setup.seeds) or setup.seeds[:3]
+
+
+def sensitivity(setup: Setup, store: RunStore) -> dict[str, Any]:
+    """Every setting's curves, fastest times, delays and the four gap claims."""
+    w1s, seeds = _grid(setup)
+    variants = [(group, key, value, setup.base.replace(**{group: {key: value}}))
+                for (group, key), values in SETTINGS.items() for value in values]
+    tasks = {(group, key, value): [make_task(f, s, setup.n, setup.rate, base, w)
+                                   for f in FLEETS for w in w1s for s in seeds]
+             for group, key, value, base in variants}
+    store.run([t for ts in tasks.values() for t in ts], desc="sensitivity")
+    store.check_failures()
+    periods = [p for p in setup.prices]
+    rows = []
+    entries_all = []
+    for group, key, value, base in variants:
+        curves: dict[str, list[dict[str, Any]]] = {}
+        for f in FLEETS:
+            curves[f] = []
+            for w in w1s:
+                entries = [store.entries[make_task(f, s, setup.n, setup.rate, base, w).key]
+                           for s in seeds]
+                entries_all += entries
+                curves[f].append(point_summary(f, w, entries, setup, periods))
+        trade = {"curves": curves, "panels": list(setup.panels)}
+        gaps = {}
+        for label, period, t, paper in CLAIMS:
+            if not setup.has_period(period) or not all(
+                    period in p["cost"] for f in FLEETS for p in curves[f]):
+                continue
+            g = gap_at_time(trade, period, t)
+            gaps[label] = {"gap": g[MEASURE], "sd": g["soc_sd"], "reached": g["reached"],
+                           "t_used": g["t_used"], "paper": paper,
+                           "distance": g[MEASURE] - paper}
+        rows.append({
+            "parameter": f"{group}.{key}", "value": value,
+            "base": value == getattr(getattr(setup.base, group), key),
+            "fastest": {f: {t: x_span([(p[t], 0.0) for p in curves[f]])[0]
+                            for t in (PAPER_TIME, OUR_TIME)} for f in FLEETS},
+            "delay_at_max_w1": {f: max(curves[f], key=lambda p: p["w1"])["mean_delay_s"]
+                                for f in FLEETS},
+            "gaps": gaps, "violations": sum(p["violations"] for f in FLEETS for p in curves[f])})
+    return {"rows": rows, "w1_grid": list(w1s), "seeds": list(seeds), "fleets": list(FLEETS),
+            "stats": run_stats(entries_all)}
