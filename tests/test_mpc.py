@@ -206,6 +206,17 @@ def test_trip_soc_reference_keeps_the_shev_charge_sustaining():
     assert drain["trip"] < 0.5 * drain["horizon"]
 
 
+def test_terminal_soc_term_makes_the_shev_trip_charge_sustaining():
+    # W4's square alone settles at ΔSOC ≈ −λ/(2 W4) (λ ≈ 303 g per unit SOC); the terminal
+    # term, above λ, puts the charge back by the exit
+    p = P.replace(weights={"soc_terminal": 3000.0})
+    assert LocalMpc("shev", p).form.problem.is_dpp()
+    quadratic = P.shev.soc_initial - run_solo("shev", 8.0, P).soc_end
+    terminal = P.shev.soc_initial - run_solo("shev", 8.0, p).soc_end
+    assert quadratic > 2e-3
+    assert abs(terminal) < 0.2 * quadratic
+
+
 @pytest.mark.parametrize("vtype", ["shev", "cv", "bev"])
 def test_time_bounds_on_the_relaxed_time_are_met_by_inflating_zeta(vtype):
     # solver.time_bounds = "relaxed" (the paper as printed): a bound that asks for a wait is

@@ -90,7 +90,8 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
     rows = data["sensitivity"]["rows"]
     assert [(r["parameter"], r["value"]) for r in rows] == [
         ("road.a_max_mps2", 3.0), ("road.a_max_mps2", 4.5), ("road.a_max_mps2", 6.5),
-        ("road.t_delta_s", 0.5), ("road.t_delta_s", 1.0), ("road.t_delta_s", 1.5)]
+        ("road.t_delta_s", 0.5), ("road.t_delta_s", 1.0), ("road.t_delta_s", 1.5),
+        ("weights.soc_terminal", 0.0), ("weights.soc_terminal", 3000.0)]
     fastest = [r["fastest"]["shev"]["mean_control_zone_s"] for r in rows[:3]]
     assert fastest[0] > fastest[1] > fastest[2]  # a higher traction limit is faster
     assert "W1=" in first["out"]  # the 12 s search says which W1 it used

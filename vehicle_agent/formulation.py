@@ -173,6 +173,15 @@ class MpcFormulation:
             # counted from the trip's initial SOC (soc_offset = SOC(k) − SOC_0), not from SOC(k)
             self.soc_offset = P(name="soc_offset")
             energy_cost = w.fuel_per_g * fuel + w.soc_dev * cp.square(self.soc_offset + soc_end)
+            if w.soc_terminal > 0:
+                # SOC(end) ≥ SOC_0 as an exact penalty on its one-sided violation: the row of
+                # the exit (or the horizon's end) gets SOC_0 − SOC(k) in soc_term_lo, every
+                # other row a value it never binds
+                self.soc_term_lo = P(N, name="soc_term_lo")
+                self.soc_term_slack = cp.Variable(name="soc_term_slack")
+                cons += [soc_rel + self.soc_term_slack >= self.soc_term_lo,
+                         self.soc_term_slack >= 0]
+                energy_cost = energy_cost + w.soc_terminal * self.soc_term_slack
         elif vtype == "cv":
             cv = params.cv
             cons += [F1 >= 0, F1 <= cv.power_max_w / KJ * zp]

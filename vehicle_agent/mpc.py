@@ -253,6 +253,12 @@ class LocalMpc:
             put(f.store_hi, max(sh.soc_max - state.soc, 0.0))
             trip = self.p.weights.soc_reference == "trip"
             put(f.soc_offset, state.soc - sh.soc_initial if trip else 0.0)
+            if self.p.weights.soc_terminal > 0:
+                # on the exit's row once the horizon reaches it, else on the horizon's end;
+                # every other row gets a value below any SOC change, so it does not bind
+                lo = np.full(N, -2.0)
+                lo[min(road.exit_step - state.k - 1, N - 1)] = sh.soc_initial - state.soc
+                put(f.soc_term_lo, lo)
         elif self.vtype == "bev":
             bev = self.p.bev
             cap_kj = bev.battery_capacity_j / KJ

@@ -70,19 +70,20 @@ def gap_at_time(trade: Mapping[str, Any], period: str, t_s: float,
                     f"compared at {t_used:.2f} s")
     else:
         note = "the sHEV and BEV curves do not overlap in time; each at its nearest point"
-    cost_bev, _, _ = interp(bev, t_used)
-    out: dict[str, Any] = {"t_target": t_s, "t_used": t_used, "reached": lo <= t_s <= hi,
+    cost_bev, _, _ = interp(bev, t_used)  # with no overlap, interp clamps each curve
+    out: dict[str, Any] = {"t_target": t_s, "t_used": t_used if lo <= hi else math.nan,
+                           "reached": lo <= t_s <= hi,
                            "span": [lo, hi], "note": note, "bev": cost_bev, "time": time}
     for kind in ("plain", "soc"):
         c, _, _ = interp(trade_curve(trade, "shev", period, kind, time), t_used)
         out[f"shev_{kind}"] = c
         out[kind] = c / cost_bev - 1 if cost_bev > 0 else math.nan
-    s_shev = seed_curves(trade, "shev", period, MEASURE, time)
+    s_shev = seed_curves(trade, "shev", period, MEASURE, time)  # (no spread without overlap)
     s_bev = seed_curves(trade, "bev", period, "plain", time)
     seed_gaps: list[float] = []
     for seed in sorted(set(s_shev) & set(s_bev)):
         a, b = s_shev[seed], s_bev[seed]
-        if not (x_span(a)[0] <= t_used <= x_span(a)[1] and x_span(b)[0] <= t_used <= x_span(b)[1]):
+        if not all(x_span(c)[0] <= t_used <= x_span(c)[1] for c in (a, b)):
             continue
         ca, _, _ = interp(a, t_used)
         cb, _, _ = interp(b, t_used)
@@ -146,15 +147,23 @@ def gap_verdict(gap: Mapping[str, Any], paper: float) -> tuple[str, float]:
         return "not measured", d
     text = f"{'agrees' if abs(d) <= GAP_TOLERANCE else 'differs'}: {pp(d)} from the paper"
     if not gap["reached"]:
-        text += f", at {gap['t_used']:.2f} s (not reached)"
+        text += f", {at(gap)} (not reached)"
     return text, d
+
+
+def at(gap: Mapping[str, Any]) -> str:
+    """Where a gap was read: "at 12.48 s", or at each fleet's nearest point."""
+    t = gap["t_used"]
+    if t is None or not math.isfinite(t):
+        return "at each fleet's nearest point"
+    return f"at {t:.2f} s"
 
 
 def _measured(gap: Mapping[str, Any]) -> str:
     sd = gap["soc_sd"]
     spread = (f" ± {100 * sd:.0f} pp (s.d. over {len(gap['seed_soc'])} of {gap['seeds']} "
               "seeds)" if math.isfinite(sd) else "")
-    return (f"gap {pct(gap[MEASURE])}{spread} {MEASURE_LABEL}, at {gap['t_used']:.2f} s "
+    return (f"gap {pct(gap[MEASURE])}{spread} {MEASURE_LABEL}, {at(gap)} "
             f"(plain {pct(gap['plain'])}, not used)")
 
 

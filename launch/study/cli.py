@@ -166,7 +166,8 @@ def command(args: argparse.Namespace) -> int:
                    "jobs": args.jobs, "platform": platform.platform(),
                    "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
         results["elapsed"] = elapsed
-        print(f"report: {write_report(setup, store, trade, prices, stats, rows, out, sens, elapsed)}")
+        path = write_report(setup, store, trade, prices, stats, rows, out, sens, elapsed)
+        print(f"report: {path}")
     _write_json(out / f"{'study' if args.what == 'report' else args.what}.json", results)
     print(f"safety: {stats['violations']} violation(s) in {stats['runs']} runs; max relaxation "
           f"gap {stats['max_relax_gap']:.2e}")

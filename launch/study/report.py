@@ -23,7 +23,7 @@ from signalfree.launch.analysis.prices import OCT_2021, OCT_2022, Q4_2021
 from signalfree.common.version import __version__
 from signalfree.launch.study.aggregate import OUR_TIME, PAPER_TIME, needs, x_span
 from signalfree.launch.study.cache import RunStore
-from signalfree.launch.study.claims import GAP_TOLERANCE, MEASURE, MEASURE_LABEL, pct
+from signalfree.launch.study.claims import GAP_TOLERANCE, MEASURE, MEASURE_LABEL, at, pct
 from signalfree.launch.study.sensitivity import CLAIMS as SENS_CLAIMS
 from signalfree.launch.study.design import (CLAIM_TIME_S, FLEET_LABELS, FLEETS, TARGET_TIME_S,
                                             Setup)
@@ -199,6 +199,15 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
     return path
 
 
+def _span(xs: Sequence[float], fmt: str) -> str:
+    """"a … b" over ``xs`` (one value alone), "—" for none."""
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    if not xs:
+        return "—"
+    lo, hi = min(xs), max(xs)
+    return fmt.format(lo) if lo == hi else f"{fmt.format(lo)} … {fmt.format(hi)}"
+
+
 def _sensitivity(setup: Setup, sens: Mapping[str, Any]) -> list[str]:
     """The a_max / t_δ table: fastest times, delays, and each gap claim (SOC-corrected)."""
     labels = [c[0] for c in SENS_CLAIMS]
@@ -209,9 +218,9 @@ def _sensitivity(setup: Setup, sens: Mapping[str, Any]) -> list[str]:
            "W1. Gaps: SOC-corrected, read at the claim's control-zone time (± over seeds), "
            "with the distance from the paper in pp; *: not reached, read at the nearest time "
            "both fleets reach.", "",
-           "| Setting | sHEV fastest | BEV fastest | Delay sHEV / BEV | "
-           + " | ".join(f"Gap {x}" for x in labels) + " |",
-           "|---|---|---|---|" + "---|" * len(labels)]
+           "| Setting | sHEV fastest | BEV fastest | Delay sHEV / BEV | sHEV ΔSOC, plain vs "
+           "SOC-corr. (Oct 2022) | " + " | ".join(f"Gap {x}" for x in labels) + " |",
+           "|---|---|---|---|---|" + "---|" * len(labels)]
     for r in sens["rows"]:
         f = r["fastest"]
         cells = []
@@ -222,12 +231,16 @@ def _sensitivity(setup: Setup, sens: Mapping[str, Any]) -> list[str]:
                 continue
             sd = "" if g["sd"] is None or not math.isfinite(g["sd"]) else f" ± {100 * g['sd']:.0f}"
             cells.append(f"{pct(g['gap'])}{sd} ({100 * g['distance']:+.0f} pp)"
-                         + ("" if g["reached"] else f"* at {g['t_used']:.2f} s"))
+                         + ("" if g["reached"] else f"* {at(g)}"))
         name = r["parameter"].split(".")[1]
+        dsoc = _span(r["shev_delta_soc"], "{:+.4f}")
+        plain_vs_soc = _span([100 * x for x in r["shev_plain_vs_soc"].get(OCT_2022, [])],
+                             "{:+.1f}")
         out.append(f"| {name} = {r['value']:g}{' (base)' if r['base'] else ''} | "
                    f"{f['shev'][PAPER_TIME]:.2f} / {f['shev'][OUR_TIME]:.2f} s | "
                    f"{f['bev'][PAPER_TIME]:.2f} / {f['bev'][OUR_TIME]:.2f} s | "
                    f"{r['delay_at_max_w1']['shev']:.2f} / {r['delay_at_max_w1']['bev']:.2f} s | "
+                   f"{dsoc}, {plain_vs_soc} % | "
                    + " | ".join(cells) + " |")
     amax = [r for r in sens["rows"] if r["parameter"] == "road.a_max_mps2"]
     if amax:
@@ -288,7 +301,8 @@ def _soc_deficit(setup: Setup, prices: Mapping[str, Any], g: Mapping[str, float]
         f"gap {pct(g['plain'])} plain against {pct(g[MEASURE])} {MEASURE_LABEL}). The deficit "
         "is where eq. 27's quadratic term itself settles: fuel saved by drawing ΔSOC is "
         "λ·|ΔSOC| with λ = α_PS/|a_SOC| "
-        f"= {lam_g:.0f} g per unit SOC, and W3·λ·ΔSOC + W4·ΔSOC² is least at ΔSOC = −W3·λ/(2·W4) "
+        f"= {lam_g:.0f} g per unit SOC, and W3·λ·ΔSOC + W4·ΔSOC² is least at "
+        "ΔSOC = −W3·λ/(2·W4) "
         f"= {predicted:+.4f} at W4 = {w.soc_dev:g} (`weights.soc_reference = \"trip\"`, so the "
         "square counts from the trip's initial SOC); the rest is the SOC fit's charging bias "
         "(eq. 15 against the pack, `docs/models.md` §2.5). A larger W4 shrinks the deficit only "

@@ -1,5 +1,7 @@
-"""Sensitivity of the gap claims to the two road choices that bound how fast a fleet can go:
-the traction limit a_max (``road.a_max_mps2``) and the time gap t_δ (``road.t_delta_s``).
+"""Sensitivity of the gap claims to the two road choices that bound how fast a fleet can go,
+the traction limit a_max (``road.a_max_mps2``) and the time gap t_δ (``road.t_delta_s``), and to
+the sHEV's charge-sustaining terminal term (``weights.soc_terminal``: 0, the printed W4 form
+alone, or on, where the plain and the SOC-corrected sHEV costs should agree).
 
 For each value of :data:`SETTINGS` the sHEV and the BEV are run over a short W1 grid
 (:data:`W1_GRID`) and a few seeds (:data:`SEEDS`), everything else at the study's base; each
@@ -29,7 +31,10 @@ from signalfree.launch.study.tasks import make_task
 SETTINGS: dict[tuple[str, str], tuple[float, ...]] = {
     ("road", "a_max_mps2"): (3.0, 4.5, 6.5),  # 0.31 g (default) … the tyre limit |a_min|
     ("road", "t_delta_s"): (0.5, 1.0, 1.5),
+    # the printed W4 form alone, and with the charge-sustaining terminal term (sHEV only)
+    ("weights", "soc_terminal"): (0.0, 3000.0),
 }
+ONLY_FLEETS = {("weights", "soc_terminal"): ("shev",)}  # the others run at the base
 FLEETS = ("shev", "bev")  # the gap claims
 W1_GRID = (2.0, 8.0, 32.0)  # points of the main sHEV and BEV grids
 SEEDS = (1, 2, 3)
@@ -50,22 +55,26 @@ def _grid(setup: Setup) -> tuple[tuple[float, ...], tuple[int, ...]]:
 def sensitivity(setup: Setup, store: RunStore) -> dict[str, Any]:
     """Every setting's curves, fastest times, delays and the four gap claims."""
     w1s, seeds = _grid(setup)
-    variants = [(group, key, value, setup.base.replace(**{group: {key: value}}))
+    def params_of(group: str, key: str, value: float, fleet: str) -> Any:
+        if fleet not in ONLY_FLEETS.get((group, key), FLEETS):
+            return setup.base
+        return setup.base.replace(**{group: {key: value}})
+
+    variants = [(group, key, value, {f: params_of(group, key, value, f) for f in FLEETS})
                 for (group, key), values in SETTINGS.items() for value in values]
-    tasks = {(group, key, value): [make_task(f, s, setup.n, setup.rate, base, w)
-                                   for f in FLEETS for w in w1s for s in seeds]
-             for group, key, value, base in variants}
-    store.run([t for ts in tasks.values() for t in ts], desc="sensitivity")
+    store.run([make_task(f, s, setup.n, setup.rate, bases[f], w)
+               for _, _, _, bases in variants for f in FLEETS for w in w1s for s in seeds],
+              desc="sensitivity")
     store.check_failures()
     periods = [p for p in setup.prices]
     rows = []
     entries_all = []
-    for group, key, value, base in variants:
+    for group, key, value, bases in variants:
         curves: dict[str, list[dict[str, Any]]] = {}
         for f in FLEETS:
             curves[f] = []
             for w in w1s:
-                entries = [store.entries[make_task(f, s, setup.n, setup.rate, base, w).key]
+                entries = [store.entries[make_task(f, s, setup.n, setup.rate, bases[f], w).key]
                            for s in seeds]
                 entries_all += entries
                 curves[f].append(point_summary(f, w, entries, setup, periods))
@@ -86,6 +95,11 @@ def sensitivity(setup: Setup, store: RunStore) -> dict[str, Any]:
                             for t in (PAPER_TIME, OUR_TIME)} for f in FLEETS},
             "delay_at_max_w1": {f: max(curves[f], key=lambda p: p["w1"])["mean_delay_s"]
                                 for f in FLEETS},
-            "gaps": gaps, "violations": sum(p["violations"] for f in FLEETS for p in curves[f])})
+            "gaps": gaps, "violations": sum(p["violations"] for f in FLEETS for p in curves[f]),
+            # how far the plain sHEV cost is below the SOC-corrected one, over the W1 grid
+            "shev_plain_vs_soc": {per: [p["cost"][per]["plain"] / p["cost"][per]["soc"] - 1
+                                        for p in curves["shev"]]
+                                  for per in (OCT_2022,) if per in curves["shev"][0]["cost"]},
+            "shev_delta_soc": [p["mean_delta_soc"] for p in curves["shev"]]})
     return {"rows": rows, "w1_grid": list(w1s), "seeds": list(seeds), "fleets": list(FLEETS),
             "stats": run_stats(entries_all)}
