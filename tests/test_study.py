@@ -75,7 +75,9 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
     assert "violation(s) over" in text and "max relaxation gap" in text  # the safety line
     assert "0.718" in text and "0.750" in text  # why the two gap claims cannot both hold
     sens = text[text.index("## Sensitivity"):].split("\n## ")[0]
-    for needle in ("a_max_mps2 = 6.5", "t_delta_s = 0.5", "(base)", "Gap 12 s, 2021 Q4"):
+    for needle in ("a_max_mps2 = 6.5", "t_delta_s = 0.5", "(base)", "Gap 12 s, 2021 Q4",
+                   "soc_terminal = 3000", "loss_coeff_per_w = 3.6e-06", "CV coefficients",
+                   "Charging efficiency", "regeneration limit"):
         assert needle in sens, needle
     assert "This report took" in text and "min of wall time" in text
     for name in ("tradeoff.png", "tradeoff.svg", "prices.png", "prices.svg"):
@@ -91,7 +93,10 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
     assert [(r["parameter"], r["value"]) for r in rows] == [
         ("road.a_max_mps2", 3.0), ("road.a_max_mps2", 4.5), ("road.a_max_mps2", 6.5),
         ("road.t_delta_s", 0.5), ("road.t_delta_s", 1.0), ("road.t_delta_s", 1.5),
-        ("weights.soc_terminal", 0.0), ("weights.soc_terminal", 3000.0)]
+        ("weights.soc_terminal", 0.0), ("weights.soc_terminal", 3000.0),
+        ("bev.loss_coeff_per_w", 2.4e-6), ("bev.loss_coeff_per_w", 3e-6),
+        ("bev.loss_coeff_per_w", 3.6e-6), ("bev.motor_power_min_w", -36e3),
+        ("bev.motor_power_min_w", -30e3), ("bev.motor_power_min_w", -24e3)]
     fastest = [r["fastest"]["shev"]["mean_control_zone_s"] for r in rows[:3]]
     assert fastest[0] > fastest[1] > fastest[2]  # a higher traction limit is faster
     assert "W1=" in first["out"]  # the 12 s search says which W1 it used

@@ -191,8 +191,10 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
     if stats["unsafe"]:
         lines += [""] + [f"- {_md_escape(u)}" for u in stats["unsafe"][:20]]
     if sens is not None:
-        lines += ["", "## Sensitivity: the traction limit a_max and the time gap t_δ", ""]
+        lines += ["", "## Sensitivity: a_max, t_δ, the sHEV's SOC term, the BEV's coefficients",
+                  ""]
         lines += _sensitivity(setup, sens)
+        lines += _coefficient_notes(setup, rows, prices)
     lines += ["", "## Where we agree, where not, and why", ""] + _discussion(setup, trade, prices)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -258,6 +260,40 @@ def _sensitivity(setup: Setup, sens: Mapping[str, Any]) -> list[str]:
                 "`docs/models.md` §2.3): a larger value is a sensitivity, not a better "
                 "reading of the paper, which states none; the table shows how much of each "
                 "verdict rests on it."]
+    return out
+
+
+def _coefficient_notes(setup: Setup, rows: Sequence[Mapping[str, Any]],
+                       prices: Mapping[str, Any]) -> list[str]:
+    """What the CV coefficients and the charging efficiency do, for the same trips."""
+    out = [""]
+    cv = rows[0].get("data", {}) if rows else {}
+    m = cv.get("min_margin")
+    if m is not None and math.isfinite(m):
+        holds = (1 + m) * 0.8 > 1
+        out.append(
+            f"- **CV coefficients** (α0 = {setup.base.cv.idle_fuel_g_per_s:g} g/s, α1 = "
+            f"{setup.base.cv.fuel_g_per_kj:g} g/kJ, a Willans line chosen in `docs/costs.md`, "
+            "not fitted to a named model): both −20 % scale every CV cost by 0.8 for the same "
+            "trips (either alone by less), so the claim that the CV is dearest "
+            + ("survives" if holds else "fails") + f" −20 %: its smallest margin {pct(m)} "
+            f"{'exceeds' if holds else 'is below'} the 25 % it needs. The trips themselves "
+            "would change a little, as the CV's objective weighs fuel against time.")
+    g = prices["gaps"].get(OCT_2022)
+    if g:
+        eta = setup.cost_model.charging_efficiency
+        lo, hi = 0.85, 0.95
+        out.append(
+            f"- **Charging efficiency** (η = {eta:g}, chosen): the BEV's cost is ∝ 1/η, so "
+            "(1 + gap) ∝ η for the same trips; from η = "
+            f"{lo:g} to {hi:g} the ≈12 s Oct 2022 gap ({MEASURE_LABEL}) runs from "
+            f"{pct((1 + g[MEASURE]) * lo / eta - 1)} to {pct((1 + g[MEASURE]) * hi / eta - 1)} "
+            f"(at {eta:g}: {pct(g[MEASURE])}).")
+    out.append(
+        f"- **The BEV's regeneration limit** ({-setup.base.bev.motor_power_min_w / 1e3:g} kW, "
+        f"twice the sHEV's {-setup.base.shev.ss_power_min_w / 1e3:g} kW SS limit) and its loss "
+        f"coefficient β = {setup.base.bev.loss_coeff_per_w:g} 1/W are our choices "
+        "(`docs/costs.md`); the rows above at ±20 % show how much of every gap rests on them.")
     return out
 
 

@@ -1,7 +1,9 @@
 """Sensitivity of the gap claims to the two road choices that bound how fast a fleet can go,
 the traction limit a_max (``road.a_max_mps2``) and the time gap t_δ (``road.t_delta_s``), and to
 the sHEV's charge-sustaining terminal term (``weights.soc_terminal``: 0, the printed W4 form
-alone, or on, where the plain and the SOC-corrected sHEV costs should agree).
+alone, or on, where the plain and the SOC-corrected sHEV costs should agree), and to the BEV's
+unsourced coefficients (β, the regeneration limit; ±20 %). The CV's coefficients and the
+charging efficiency change a cost, for the same trips, by a factor the report states instead.
 
 For each value of :data:`SETTINGS` the sHEV and the BEV are run over a short W1 grid
 (:data:`W1_GRID`) and a few seeds (:data:`SEEDS`), everything else at the study's base; each
@@ -33,8 +35,13 @@ SETTINGS: dict[tuple[str, str], tuple[float, ...]] = {
     ("road", "t_delta_s"): (0.5, 1.0, 1.5),
     # the printed W4 form alone, and with the charge-sustaining terminal term (sHEV only)
     ("weights", "soc_terminal"): (0.0, 3000.0),
+    # the BEV's unsourced coefficients, ±20 % (docs/costs.md): the loss coefficient β and the
+    # regeneration limit
+    ("bev", "loss_coeff_per_w"): (2.4e-6, 3.0e-6, 3.6e-6),
+    ("bev", "motor_power_min_w"): (-36e3, -30e3, -24e3),
 }
-ONLY_FLEETS = {("weights", "soc_terminal"): ("shev",)}  # the others run at the base
+ONLY_FLEETS = {("weights", "soc_terminal"): ("shev",),  # the other fleet runs at the base
+               ("bev", "loss_coeff_per_w"): ("bev",), ("bev", "motor_power_min_w"): ("bev",)}
 FLEETS = ("shev", "bev")  # the gap claims
 W1_GRID = (2.0, 8.0, 32.0)  # points of the main sHEV and BEV grids
 SEEDS = (1, 2, 3)
