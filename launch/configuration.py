@@ -124,8 +124,8 @@ def from_args(args: argparse.Namespace, *, traffic: bool = True) -> Configuratio
 
 def load(*, formulation: str = "corrected", params_file: str | Path | None = None,
          scenario_file: str | Path | None = None, settings: Sequence[str] = (),
-         vehicles: int | None = None, rate: float | None = None, seed: int | None = None, fleet: str | None = None,
-         traffic: bool = True) -> Configuration:
+         vehicles: int | None = None, rate: float | None = None, seed: int | None = None,
+         fleet: str | None = None, traffic: bool = True) -> Configuration:
     """The final configuration; see the module docstring for the precedence.
 
     ``formulation``: a key of ``common.params.FORMULATIONS`` (``--formulation``).
