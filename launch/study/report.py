@@ -340,9 +340,10 @@ def _soc_deficit(setup: Setup, prices: Mapping[str, Any], g: Mapping[str, float]
         f"= {lam_g:.0f} g per unit SOC, and W3·λ·ΔSOC + W4·ΔSOC² is least at "
         "ΔSOC = −W3·λ/(2·W4) "
         f"= {predicted:+.4f} at W4 = {w.soc_dev:g} (`weights.soc_reference = \"trip\"`, so the "
-        "square counts from the trip's initial SOC); the rest is the SOC fit's charging bias "
-        "(eq. 15 against the pack, `docs/models.md` §2.5). A larger W4 shrinks the deficit only "
-        "as 1/W4; the SOC-corrected cost charges it, and is the measure of every verdict.")
+        f"square counts from the trip's initial SOC), {measured - predicted:+.4f} from the "
+        "measured value (the linear SOC fit of eq. 15 against the pack, and the trips' last "
+        "steps, `docs/models.md` §8). A larger W4 shrinks the deficit only as 1/W4; the "
+        "SOC-corrected cost charges it, and is the measure of every verdict.")
 
 
 def _discussion(setup: Setup, trade: Mapping[str, Any], prices: Mapping[str, Any]) -> list[str]:
