@@ -19,7 +19,7 @@ workers (default min(2, cores)), one BLAS thread each.
 
 Use::
 
-    signalfree study report -o study-report              # the full study (~35 min on 2 cores)
+    signalfree study report -o study-report              # the full study (~16 min, 2 idle cores)
     signalfree study tradeoff --quick -o /tmp/q --jobs 1 # the whole path in seconds
     signalfree study prices --prices my_prices.csv
 
