@@ -25,6 +25,7 @@ from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
 from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER, default_nodes
 from signalfree.coordinator.node import Coordinator
+from signalfree.coordinator.ordering import DEFAULT_ORDER, OrderPolicy
 from signalfree.coordinator.plan_check import PlanLimits
 from signalfree.vehicle_agent.agent import AgentCore, AgentSpec
 from signalfree.vehicle_agent.mpc import LocalMpc
@@ -36,6 +37,7 @@ class InProcessResult:
     coordinator: dict = field(default_factory=dict)
     agent_dropped: dict = field(default_factory=dict)
     denied: dict = field(default_factory=dict)  # (node, key) -> messages the access table refused
+    ordering: dict = field(default_factory=dict)  # Coordinator.ordering_stats()
 
 
 def agent_specs(scenario: Scenario) -> list[AgentSpec]:
@@ -44,7 +46,9 @@ def agent_specs(scenario: Scenario) -> list[AgentSpec]:
 
 def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
                   record_path: str | None = None, metadata: dict | None = None,
-                  progress=None) -> InProcessResult:
+                  progress=None, order: str | OrderPolicy = DEFAULT_ORDER) -> InProcessResult:
+    """Run ``scenario`` to the end. ``order``: the crossing-order policy, a name of
+    ``ORDER_POLICIES`` or an ``OrderPolicy``."""
     keys = RunKeys(run_id)
     result = InProcessResult()
     mpcs: dict[str, LocalMpc] = {}
@@ -69,6 +73,7 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             recorder = Recorder(bus.node(RECORDER), keys, writer, mode="sim")
             recorder.start()
         coordinator = Coordinator(bus.node(COORDINATOR), keys, roster=scenario.roster(),
+                                  order=order, road=params.road,
                                   plan_limits=PlanLimits.of(params))
         coordinator.start()
         agents = []
@@ -97,6 +102,7 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             result.agent_dropped[agent.spec.vid] = dict(agent.stats.dropped)
         result.coordinator = coordinator.counters.to_dict()
         result.denied = dict(bus.denied)
+        result.ordering = coordinator.ordering_stats()
         coordinator.close()
         if recorder is not None:
             recorder.stop()

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -44,13 +43,21 @@ from pathlib import Path
 from typing import Any
 
 from signalfree.common.bus import InMemoryBus
-from signalfree.common.errors import ConfigError, LogError, MessageError
+from signalfree.common.errors import ConfigError, LogError
 from signalfree.common.keys import RunKeys, vid_of
-from signalfree.common.messages import PlanMessage, decode_message
+from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
-from signalfree.launch.recording import META_PARAMS, META_SOFTWARE, LogReader, metadata_values
 from signalfree.common.version import __version__
+from signalfree.launch.jsonsafe import json_safe
 from signalfree.launch.logs import recorded_mode, recorded_run_id
+from signalfree.launch.recording import (
+    META_PARAMS,
+    META_SOFTWARE,
+    LogReader,
+    decode_payload,
+    metadata_values,
+    part_path,
+)
 
 PLANS_BY = ("auto", "time", "used")  # --plans-by: auto, deterministic agent, real-time agent
 NOT_COMPARED = ("solve_ms", "pid")  # wall time and process: not reproducible
@@ -74,7 +81,7 @@ class StepDifference:
     values: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return _json_safe(asdict(self))
+        return json_safe(asdict(self))
 
 
 @dataclass
@@ -133,16 +140,6 @@ class CheckReport:
                 "mismatches": [c.first.to_dict() for c in self.vehicles.values() if c.first]}
 
 
-def _json_safe(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, (list, tuple)):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _json_safe(x) for k, x in v.items()}
-    return v
-
-
 # -- the log's inputs ----------------------------------------------------------------------------
 def recorded_params(metadata: dict[str, dict[str, str]]) -> Params:
     """The run's parameters from the log's ``params`` record; LogError if it lacks any group or
@@ -186,11 +183,7 @@ def _collect(reader: LogReader, keys: RunKeys, wanted: set[str] | None
             continue
         if rec.topic == keys.plan(vid):
             v = out.setdefault(vid, _VehicleLog())
-            try:
-                msg = decode_message(rec.payload)
-            except MessageError:  # SchemaVersionError (a LogError) goes up: exit 2
-                v.undecodable += 1
-                continue
+            msg, _ = decode_payload(rec.payload)  # undecodable, foreign, oversized: None
             if isinstance(msg, PlanMessage) and msg.vid == vid:
                 v.plans.append(msg)
             else:
@@ -331,10 +324,11 @@ def check_log(source: str | Path | LogReader, *, vehicles: Sequence[str] | None 
     if isinstance(source, LogReader):
         reader, opened = source, False
     else:
-        if not Path(source).is_file():
+        if not Path(source).exists() and not part_path(source, 1).exists():
             raise ConfigError(f"{source}: no such file")
-        reader, opened = LogReader(source), True
+        reader, opened = LogReader(source), True  # a split set's first part or folder too
     try:
+        reader.check_schema()
         md = reader.metadata()
         scenario, _ = load_run(md)
         params = recorded_params(md)

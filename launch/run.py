@@ -8,10 +8,15 @@ fleet) deterministically and writes one MCAP log. The pieces:
    before this process opens any Zenoh session. Every node is forked from it, so an agent is
    ready to solve within milliseconds of being started.
 2. This process opens the router (a Python Zenoh session in router mode on a free
-   ``tcp/127.0.0.1`` port, multicast scouting off) and a client session for progress.
-3. The recorder, then the agents, then the coordinator are started; each waits for readiness
-   through liveliness tokens, never a sleep (agents announce themselves only once the
-   coordinator's token is there, so none of them solves while the others are still starting).
+   ``tcp/127.0.0.1`` port, multicast scouting off) and a client session for progress. With
+   ``--routers N`` it opens N linked routers instead (``launch/mesh.py``: a star on loopback,
+   standing in for N hosts) and waits until every router sees every other one (liveliness
+   tokens and data probes; after 30 s: one line, exit code 3); the recorder, the coordinator
+   and this process use router 0, the agents the others, round-robin.
+3. The recorder, then the agents, then the coordinator are started (in real-time mode the
+   coordinator before the agents); each waits for readiness through liveliness tokens, never
+   a sleep (agents announce themselves only once the coordinator's token is there, so none of
+   them solves while the others are still starting).
 4. Agents exit after L+S; the recorder closes the log once every CAV's end is recorded (its
    exit plan, or the coordinator's ``vanished`` event for one that crashed).
 5. The summary is computed from the log itself (``launch/analysis/summary.py``, on the log's
@@ -28,14 +33,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import logging
+import math
 import os
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from signalfree.launch.mesh import MESH_TIMEOUT_S
 
 log = logging.getLogger(__name__)
 
@@ -53,8 +60,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_configuration(p)  # --params --scenario --set --vehicles --rate --seed --fleet
     p.add_argument("--out", type=Path, help="log file (default signalfree-<run id>.mcap)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    from signalfree.launch.recorder import add_split_arguments
+
+    add_split_arguments(p)  # --max-log-duration, --max-log-size (checked by split_limits)
     p.add_argument("--realtime", type=float, metavar="X",
                    help="pace by the wall clock at X times real time (not deterministic)")
+    from signalfree.coordinator.ordering import DEFAULT_ORDER, ORDER_POLICIES
+
+    p.add_argument("--order", choices=ORDER_POLICIES, default=DEFAULT_ORDER,
+                   help="crossing-order policy of the coordinator (default: %(default)s, the "
+                        "paper's; docs/coordinator.md)")
     p.add_argument("--price", default="2022-10", help="price period for the costs")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--print-config", action="store_true",
@@ -63,6 +78,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
                    help="serve the run live to Foxglove on ws://127.0.0.1:PORT")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after [s wall]")
+    p.add_argument("--routers", type=int, default=1, metavar="N",
+                   help="N linked routers on loopback, standing in for N hosts (1..8, "
+                        "default 1): coordinator and recorder on the first, the agents "
+                        "round-robin on the others (launch/mesh.py)")
     p.add_argument("--no-progress", action="store_true")
     secure = p.add_mutually_exclusive_group()
     secure.add_argument("--secure", dest="secure", action="store_true", default=SECURE_DEFAULT,
@@ -95,9 +114,14 @@ class RunConfig:
     kill_recorder_at_plans: int | None = None
     recorder_flush_interval_s: float = 1.0  # [s wall] RecorderConfig.flush_interval_s
     measure_relay: bool = False  # benchmarks: receipt time of every plan and of its relays
+    routers: int = 1  # linked routers on loopback (launch/mesh.py), 1..8
+    mesh_timeout_s: float = MESH_TIMEOUT_S  # [s wall] wait for the mesh, then exit code 3
     sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
     secure: bool = SECURE_DEFAULT  # credentials, access control and TLS (common/zenoh_security)
     credentials: Path | None = None  # a materials folder to use; None: new ones per run
+    max_log_duration_s: float | None = None  # [s of log time] RecorderConfig's, splits the log
+    max_log_size_mb: float | None = None  # [MB] RecorderConfig's
+    order: str = "fifo"  # crossing-order policy (coordinator/ordering.py, ORDER_POLICIES)
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:
@@ -126,12 +150,20 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     if not out.parent.is_dir():
         raise ConfigError(f"--out {out}: no such folder {out.parent} (create it first)")
     from signalfree.launch.analysis.prices import price
+    from signalfree.launch.recorder import split_limits
 
     price(args.price)  # an unknown period is a ConfigError now, not after the run
+    from signalfree.launch.mesh import check_router_count
+
+    if args.order != "fifo" and args.realtime is not None:
+        raise ConfigError(f"--order {args.order} reorders CAVs: it needs the deterministic "
+                          "mode (no --realtime)")
     return RunConfig(configuration.scenario, configuration.params, out, run_id, args.realtime,
                      args.price, args.timeout, not args.no_progress and not args.json,
                      args.foxglove, args.overwrite, sources=dict(configuration.sources),
-                     secure=secure, credentials=credentials)
+                     routers=check_router_count(args.routers), order=args.order,
+                     **split_limits(args), secure=secure,
+                     credentials=credentials)
 
 
 def _check_materials(folder: Path, scenario):
@@ -175,13 +207,33 @@ def print_config(config: RunConfig) -> None:
         "run_id": config.run_id, "out": str(config.out),
         "mode": "realtime" if config.realtime else "deterministic",
         "realtime": config.realtime,
+        "order": config.order,
         "scenario": config.scenario.to_dict(),
         "params": config.params.to_dict(),
         "sources": config.sources,
         "secure": config.secure,
         "zenoh": {"router": json.loads(config_text(router_config_dict(7447))),
                   "client": json.loads(config_text(client_config_dict("tcp/127.0.0.1:7447")))},
+        "mesh": _mesh_description(config),
     }, indent=2))
+
+
+def _mesh_description(config: RunConfig) -> dict:
+    """``--print-config``'s view of the mesh (launch/mesh.py), with example ports from 7447:
+    each router's Zenoh config and the nodes that connect to it."""
+    from signalfree.common.zenoh_config import config_text, endpoint_for, router_config_dict
+    from signalfree.launch.mesh import agent_router
+
+    n = config.routers
+    vids = [v.vid for v in config.scenario.vehicles]
+    routers = []
+    for i in range(n):
+        connect = [endpoint_for(7447)] if i else []
+        routers.append({
+            "config": json.loads(config_text(router_config_dict(7447 + i, connect=connect))),
+            "nodes": (["launcher", "recorder", "coordinator"] if i == 0 else [])
+            + [vid for j, vid in enumerate(vids) if agent_router(j, n) == i]})
+    return {"topology": "star", "routers": routers}
 
 
 def command(args: argparse.Namespace) -> int:
@@ -311,13 +363,13 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
     from signalfree.common.errors import SignalfreeError
     from signalfree.common.keys import RunKeys
-    from signalfree.launch.analysis.prices import price
-    from signalfree.launch.analysis.run_metadata import params_record, scenario_record
-    from signalfree.common.zenoh_bus import ZenohBus, open_router
+    from signalfree.common.zenoh_bus import ZenohBus
     from signalfree.common.zenoh_config import client_config
     from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER
     from signalfree.coordinator.node import CoordinatorConfig
     from signalfree.coordinator.plan_check import PlanLimits
+    from signalfree.launch.analysis.prices import price
+    from signalfree.launch.analysis.run_metadata import params_record, scenario_record
     from signalfree.launch.recorder import RecorderConfig
     from signalfree.vehicle_agent.agent import AgentConfig, AgentSpec
 
@@ -341,8 +393,10 @@ def main(config: RunConfig) -> tuple[dict, int]:
         return None if materials is None else materials.node(name)
 
     stats["secure"] = materials is not None
-    with materials_dir, open_router(security=materials) as router, \
-            ZenohBus.open(client_config(router.endpoint, security=security(LAUNCHER))) as bus:
+    with materials_dir, _open_mesh(config, stats, materials) as mesh, \
+            ZenohBus.open(client_config(mesh.hub.endpoint, security=security(LAUNCHER))) as bus:
+        router = mesh.hub  # the coordinator's, the recorder's and this process's router
+        agent_endpoints = _agent_endpoints(mesh, sc)
         bus.watch_liveliness(keys.everything(), watch.token, watch.gone)
         bus.subscribe(keys.all_plans(), watch.plan)
         if config.measure_relay:
@@ -354,9 +408,13 @@ def main(config: RunConfig) -> tuple[dict, int]:
             rec_cfg = RecorderConfig(
                 endpoint=router.endpoint, run_id=config.run_id, out=config.out, mode=mode,
                 scenario=scenario_record(sc, params),
-                params=params_record(params, mode=mode, extra={"run_id": config.run_id}),
+                params=params_record(params, mode=mode, extra={"run_id": config.run_id,
+                                                                      "order": config.order}),
                 expected_exits=n, timeout_s=config.timeout_s, overwrite=config.overwrite,
-                flush_interval_s=config.recorder_flush_interval_s, security=security(RECORDER))
+                flush_interval_s=config.recorder_flush_interval_s,
+                max_log_duration_s=config.max_log_duration_s,
+                max_log_size_mb=config.max_log_size_mb,
+                security=security(RECORDER))
             procs["recorder"] = ctx.Process(target=_recorder_target, args=(rec_cfg,),
                                             name="recorder")
             procs["recorder"].start()
@@ -369,6 +427,19 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                 desc="signalfree run", file=sys.stderr, leave=False,
                                 disable=None)  # None: off when stderr is not a terminal
                 watch.on_plan = lambda msg: progress.update(1)
+            roster = None if config.realtime else tuple(sc.roster())
+            coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
+                                          roster=roster, log_level="WARNING",
+                                          order=config.order,
+                                          road=params.to_dict()["road"],
+                                          security=security(COORDINATOR),
+                                          plan_limits=PlanLimits.of(params))
+            if config.realtime:
+                # Real time: the coordinator first, so that each agent announces at its own
+                # admission time (or, when the machine is too slow for the pace, as soon as it
+                # is ready: agents start one by one in admission order, so announcements still
+                # arrive in that order and the crossing order stays the admission order).
+                _start_coordinator(ctx, procs, coord_cfg, watch, keys)
             # real time: sim time 0 is once every agent is likely up (they start one by one)
             epoch = time.time() + 1.0 + 0.3 * n if config.realtime else 0.0
             params_dict = params.to_dict()
@@ -377,7 +448,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
             # opening at once on two cores would only slow every one of them down
             for v in sc.vehicles:
                 spec = AgentSpec.of(sc, v.vid)
-                cfg = AgentConfig(router.endpoint, config.run_id, spec, params_dict,
+                cfg = AgentConfig(agent_endpoints[v.vid], config.run_id, spec, params_dict,
                                   config.realtime, epoch,
                                   crash_at_k=config.kill_after.get(v.vid),
                                   security=security(v.vid))
@@ -390,17 +461,10 @@ def main(config: RunConfig) -> tuple[dict, int]:
                               or not p.is_alive(), 30.0):
                     ready_s.append(time.perf_counter() - t0)
             stats["agent_ready_s"] = ready_s
-            # agents announce themselves once the coordinator's token is there
-            roster = None if config.realtime else tuple(sc.roster())
-            coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
-                                          roster=roster, log_level="WARNING",
-                                          security=security(COORDINATOR),
-                                          plan_limits=PlanLimits.of(params))
-            procs["coordinator"] = ctx.Process(target=_coordinator_target, args=(coord_cfg,),
-                                               name="coordinator")
-            procs["coordinator"].start()
-            if not watch.wait(lambda: keys.coordinator_alive() in watch.alive, 30.0):
-                raise SignalfreeError("the coordinator did not become ready")
+            if not config.realtime:
+                # deterministic: agents announce themselves once the coordinator's token is
+                # there, so none of them solves while the others are still starting
+                _start_coordinator(ctx, procs, coord_cfg, watch, keys)
             if config.kill_recorder_at_plans is not None:
                 stats["killed_recorder"] = _kill_recorder_once_logged(
                     watch, procs["recorder"], config.out, n, config.kill_recorder_at_plans,
@@ -452,6 +516,25 @@ def main(config: RunConfig) -> tuple[dict, int]:
         elif stats.get("agent_exitcodes") and not config.kill_after:
             code = 3
     return summary, code
+
+
+def _open_mesh(config: RunConfig, stats: dict, materials=None):
+    """The run's routers (``launch/mesh.py``), open and connected: one, or ``config.routers``
+    linked on loopback; secure with ``materials``. Raises MeshError (exit code 3) if they do
+    not connect in time."""
+    from signalfree.launch.mesh import open_mesh
+
+    mesh = open_mesh(config.routers, config.run_id, timeout_s=config.mesh_timeout_s,
+                     security=materials)
+    stats["routers"] = mesh.endpoints
+    stats["mesh_ready_s"] = mesh.ready_s
+    return mesh
+
+
+def _agent_endpoints(mesh, scenario) -> dict[str, str]:
+    """{vid: the endpoint of the router its agent connects to}: round-robin in scenario
+    order over the routers other than the hub (``mesh.agent_router``)."""
+    return {v.vid: mesh.agent_endpoint(i) for i, v in enumerate(scenario.vehicles)}
 
 
 def summarise_log(path: Path, price_point) -> dict:
@@ -529,6 +612,17 @@ def _kill_process(proc, name: str) -> dict:
     if note is not None:
         log.warning("kill -9 %s: %s", name, note)
     return {"killed": killed, "exitcode": proc.exitcode, "note": note}
+
+
+def _start_coordinator(ctx, procs: dict, coord_cfg, watch: _Watch, keys) -> None:
+    """Fork the coordinator and wait for its liveliness token (readiness)."""
+    from signalfree.common.errors import SignalfreeError
+
+    procs["coordinator"] = ctx.Process(target=_coordinator_target, args=(coord_cfg,),
+                                       name="coordinator")
+    procs["coordinator"].start()
+    if not watch.wait(lambda: keys.coordinator_alive() in watch.alive, 30.0):
+        raise SignalfreeError("the coordinator did not become ready")
 
 
 def _start_foxglove(bus, keys, config: RunConfig):

@@ -13,7 +13,6 @@ import math
 import random
 
 import msgpack
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -242,8 +241,6 @@ def test_the_recorder_survives_anything(tmp_path_factory, rng):
     assert sum(counts.values()) == BATCH  # every payload recorded, none lost
 
 
-@pytest.mark.xfail(reason="issue 12 item 5 (log readers that skip foreign-schema records) is "
-                          "another branch's; passes once it is merged", strict=False)
 def test_a_fuzzed_log_reads(tmp_path):
     from signalfree.launch.logs import open_log
 

@@ -7,7 +7,9 @@ process (``signalfree.launch.inprocess``). Its life:
 1. ``start()``: subscribe to its assign and relay keys, declare its liveliness token, announce
    itself (admission time and speed) to the coordinator.
 2. The coordinator's AssignMessage gives its crossing order and its predecessors h, q, p; the
-   plans of those arrive relayed, history first.
+   plans of those arrive relayed, history first. Under a reordering crossing-order policy,
+   ReassignMessages (all of them before the AssignMessage) name the predecessors that hold
+   from a later sim time on: each step uses those in force at its own t (``predecessors_at``).
 3. Before step 0, the entry rule (``neighbours.entry_hold``) decides when it enters, from its
    lane leader's plans: it may hold the entry past ``admit_s`` (an ``entry_delayed`` event).
 4. Each step k: when ``ready()`` — in deterministic mode, once every predecessor's plan current
@@ -45,6 +47,7 @@ from signalfree.common.messages import (
     AssignMessage,
     EventMessage,
     PlanMessage,
+    ReassignMessage,
     decode_message,
 )
 from signalfree.common.params import Params
@@ -95,6 +98,8 @@ class AgentCore:
                                      mpc=mpc)
         self.stats = AgentStats()
         self.assign: AssignMessage | None = None
+        # a reordering policy's reassignments, in time order; each holds from its ``t`` on
+        self.changes: list[ReassignMessage] = []
         self.tracks: dict[str, PredecessorTrack] = {}
         self.done = False
         self.changed = threading.Condition()  # notified on every message that may unblock
@@ -155,16 +160,31 @@ class AgentCore:
 
     def _on_assign(self, key: str, payload: bytes) -> None:
         try:
-            msg = AssignMessage.decode(payload)
+            msg = decode_message(payload)
         except MessageError as exc:
             return self._drop(DropReason.UNDECODABLE, str(exc))
+        if not isinstance(msg, (AssignMessage, ReassignMessage)):
+            return self._drop(DropReason.UNDECODABLE, f"a {type(msg).__name__} on the assign key")
         if msg.vid != self.spec.vid:
             return self._drop(DropReason.WRONG_VID, f"assign for {msg.vid}")
         with self.changed:
+            if isinstance(msg, ReassignMessage):
+                # roster mode: every reassignment comes before the assignment; one after it
+                # would change a schedule already in use
+                if self.assign is not None:
+                    return self._drop(DropReason.OUT_OF_ORDER,
+                                      f"reassignment at t={msg.t} after the assignment")
+                if msg not in self.changes:
+                    self.changes.append(msg)
+                    self.changes.sort(key=lambda c: c.t)
+                return
             if self.assign is None:
                 self.assign = msg
-                for vid in {msg.leader, msg.lateral, msg.opposite} - {None}:
-                    self.tracks[vid] = PredecessorTrack(vid, self.p, hold_s=self.hold_s)
+                for m in [msg, *self.changes]:
+                    for vid in (m.leader, m.lateral, m.opposite):
+                        if vid is not None and vid not in self.tracks:
+                            self.tracks[vid] = PredecessorTrack(vid, self.p,
+                                                                hold_s=self.hold_s)
                 # relays and the assignment arrive on two subscriptions, whose callbacks Zenoh
                 # may run in either order: what came first was kept for now
                 early, self._early = self._early, []
@@ -246,7 +266,16 @@ class AgentCore:
             if self.realtime:
                 return True
             t = self.ctl.state.t_s
-            return all(tr.ready_for(t) for tr in self.tracks.values())
+            return all(self.tracks[v].ready_for(t) for v in self.predecessors_at(t) if v)
+
+    def predecessors_at(self, t_s: float) -> tuple[str | None, str | None, str | None]:
+        """(h, q, p) in force at sim time ``t_s``: the assignment's, or the latest
+        reassignment's with ``t`` ≤ ``t_s``."""
+        m = self.assign
+        for change in self.changes:
+            if change.t <= t_s:
+                m = change
+        return (m.leader, m.lateral, m.opposite)
 
     def _track(self, vid: str | None) -> PredecessorTrack | None:
         return self.tracks.get(vid) if vid else None
@@ -269,9 +298,9 @@ class AgentCore:
             self.done = True
             return msg
         with self.changed:
-            prov = build_bounds(state, self.p, leader=self._track(a.leader),
-                                lateral=self._track(a.lateral),
-                                opposite=self._track(a.opposite), latest=self.realtime)
+            h, q, o = self.predecessors_at(state.t_s)
+            prov = build_bounds(state, self.p, leader=self._track(h), lateral=self._track(q),
+                                opposite=self._track(o), latest=self.realtime)
         step = self.ctl.step(prov.bounds)
         r = step.result
         msg = PlanMessage(**common, pred_t=tuple(map(float, r.pred_t_s)),
@@ -294,7 +323,7 @@ class AgentConfig:
     realtime: float | None = None  # speed-up over real time; None: deterministic sim time
     wall_epoch_s: float = 0.0  # real time (time.time()) at sim time 0, for real-time mode
     wait_timeout_s: float = 120.0  # [s wall] longest wait for a predecessor before giving up
-    allow_hostname: bool = False  # docker-compose only
+    allow_remote: bool = False  # the --allow-remote opt-in: an endpoint off 127.0.0.1
     # Fault injection (tests): SIGKILL this process right after its plan of step k is handed
     # to the bus, as a crash would; None: never. Whether that last plan leaves the process
     # before the kill is up to Zenoh's transmit queue.
@@ -319,7 +348,7 @@ def main(config: AgentConfig) -> int:
     spec = config.spec
     keys = RunKeys(config.run_id)
     mpc = take_mpc(spec.vtype, params)
-    with ZenohBus.open(client_config(config.endpoint, allow_hostname=config.allow_hostname,
+    with ZenohBus.open(client_config(config.endpoint, allow_remote=config.allow_remote,
                                      security=config.security)) as bus:
         realtime = config.realtime is not None
         core = AgentCore(bus, keys, spec, params, realtime=realtime, mpc=mpc)

@@ -14,38 +14,43 @@ Use::
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from signalfree.launch.analysis.cost import shev_bev_ratio_factor
 from signalfree.launch.analysis.prices import OCT_2021, OCT_2022, Q4_2021
 from signalfree.common.version import __version__
-from signalfree.launch.study.aggregate import needs, x_span
+from signalfree.launch.study.aggregate import OUR_TIME, PAPER_TIME, needs, x_span
 from signalfree.launch.study.cache import RunStore
-from signalfree.launch.study.claims import GAP_TOLERANCE, pct
+from signalfree.launch.study.claims import GAP_TOLERANCE, MEASURE, MEASURE_LABEL, at, pct
+from signalfree.launch.study.sensitivity import CLAIMS as SENS_CLAIMS
 from signalfree.launch.study.design import (CLAIM_TIME_S, FLEET_LABELS, FLEETS, TARGET_TIME_S,
                                             Setup)
 
 
 def format_tradeoff(trade: Mapping[str, Any]) -> str:
     lines = ["trade-off (mean over all CAVs of all seeds):",
-             "  fleet    W1  travel [s]  " + "  ".join(
-                 f"{p} plain / SOC [p]" for p in trade["panels"]) + "  violations"]
+             "  fleet    W1  CZ / travel [s]  " + "  ".join(
+                 f"{p} plain / SOC [p]" for p in trade["panels"]) + "  violations",
+             "  (time: control-zone (the paper's) / travel (ours, entry delay included))"]
     for fleet in FLEETS:
         for p in trade["curves"][fleet]:
             costs = "  ".join(
                 f"{p['cost'][per]['plain']:7.3f} / {p['cost'][per]['soc']:7.3f}    "
                 if per in p["cost"] else f"{'n/a':>21}    " for per in trade["panels"])
-            lines.append(f"  {fleet:4} {p['w1']:6g}  {p['mean_travel_time_s']:10.2f}  {costs}"
+            lines.append(f"  {fleet:4} {p['w1']:6g}  {p[PAPER_TIME]:5.2f} / {p[OUR_TIME]:5.2f}  "
+                         f"{costs}"
                          f"  {p['violations']}")
     return "\n".join(lines)
 
 
 def format_prices(prices: Mapping[str, Any]) -> str:
-    lines = [f"W1 for a {prices['target_time_s']:g} s mean travel time:"]
+    lines = [f"W1 for a {prices['target_time_s']:g} s mean control-zone time:"]
     for f in FLEETS:
         s = prices["search"][f]
-        lines.append(f"  {f:4}  W1={s['w1']:g} -> {s['mean_travel_time_s']:.2f} s ({s['note']})")
+        lines.append(f"  {f:4}  W1={s['w1']:g} -> {s[PAPER_TIME]:.2f} s control zone, "
+                     f"{s[OUR_TIME]:.2f} s travel ({s['note']})")
     lines.append("mean cost per CAV [p] (sHEV: plain / SOC-corrected):")
     for s in prices["series"]:
         per = s["period"]
@@ -73,7 +78,9 @@ def _md_escape(text: str) -> str:
 
 def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
                  prices: Mapping[str, Any], stats: Mapping[str, Any],
-                 rows: Sequence[Mapping[str, str]], out: Path) -> Path:
+                 rows: Sequence[Mapping[str, str]], out: Path,
+                 sens: Mapping[str, Any] | None = None,
+                 elapsed: Mapping[str, Any] | None = None) -> Path:
     """``out/report.md``: setup, figures, the claims table, the 12 s point, safety, discussion."""
     w = setup.base.weights
     lines = [
@@ -82,6 +89,14 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         "Reproduction of Tang et al., IFAC 2023, §4 (Figs. 3–4): the travelling cost of sHEV "
         "fleets against CV and BEV fleets as UK electricity prices rose from 2021 to 2022. "
         "Written by `signalfree study report`; `docs/study.md` explains every step.",
+        "",
+        "**How this report measures.** Every verdict on a cost uses one measure, the "
+        f"{MEASURE_LABEL} sHEV cost (the fuel a trip burnt plus the fuel that puts back the "
+        "charge it borrowed, `docs/costs.md`); the plain fuel cost is shown beside it and never "
+        "decides a verdict. Times come in two measures: the paper's **control-zone time** "
+        "(entry of the control zone to exit, no entry delay), on which the paper's claims are "
+        "judged, and our **travel time** (arrival to exit, the entry delay included); every "
+        "travel-time figure and table gives both.",
         "",
         "## Setup",
         "",
@@ -99,26 +114,37 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         "`launch/analysis/cost.py` defaults (`docs/costs.md`).",
         f"- Runs: {stats['runs']} ({store.cached} read from the cache, {store.computed} computed "
         f"now); {stats['cav_steps']} CAV-steps, {stats['cpu_ms_per_cav_step']:.1f} ms of CPU per "
-        "CAV-step (measured in the runs themselves).",
+        "CAV-step (measured in the runs themselves)."
+        + ("" if elapsed is None else
+           f" This report took {elapsed['wall_s'] / 60:.1f} min of wall time with "
+           f"--jobs {elapsed['jobs']} on {elapsed['cpu_count']} cores ({elapsed['platform']}; "
+           f"1-min load average {elapsed['load_avg_1min']:.1f} at the end, other work "
+           "included)."),
         "",
         "## Figures",
         "",
         "![Trade-off](tradeoff.png)",
         "",
-        "Fig. 3 analogue: mean cost per CAV against mean travel time, one curve per fleet "
-        "(sHEV dashed: SOC-corrected). Dotted lines at 11.5 s and 12 s. "
+        "Fig. 3 analogue: mean cost per CAV against mean time, one curve per fleet (sHEV "
+        "dashed: SOC-corrected); left against the paper's control-zone time, right against our "
+        "travel time with the entry delays. Dotted lines at 11.5 s and 12 s. "
         "[SVG](tradeoff.svg)",
         "",
         "![Prices](prices.png)",
         "",
         "Fig. 4 analogue: top, the price series by kind; bottom, the mean cost per CAV at "
-        "≈12 s mean travel time in every period. [SVG](prices.svg)",
+        "≈12 s mean control-zone time in every period (bars of a period with an approximated "
+        "price are pale and marked ≈). [SVG](prices.svg)",
         "",
         "## The paper's claims beside ours",
         "",
-        "A cost gap is (cost_sHEV − cost_BEV) / cost_BEV, with the plain sHEV fuel cost and "
-        "with the SOC-corrected one (`launch/analysis/cost.mean_cost_gap`). A gap agrees within "
-        f"{100 * GAP_TOLERANCE:.0f} percentage points.",
+        "A cost gap is (cost_sHEV − cost_BEV) / cost_BEV (`launch/analysis/cost.mean_cost_gap`), "
+        f"judged on the {MEASURE_LABEL} sHEV cost only; it agrees within "
+        f"{100 * GAP_TOLERANCE:.0f} percentage points (pp) of the paper's, and every verdict says "
+        "how far it is. Each gap is read on the trade-off curves at the control-zone time its "
+        "claim names (interpolated between W1 grid points; ± is the standard deviation of the "
+        "same reading on each seed's own curves); where no W1 reaches that time, at the "
+        "nearest time both fleets reach, and the row says so.",
         "",
         "| Claim | Paper | Measured here | Verdict | Note |",
         "|---|---|---|---|---|",
@@ -127,10 +153,12 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         lines.append("| " + " | ".join(_md_escape(r[k]) for k in
                                         ("claim", "paper", "measured", "verdict", "note")) + " |")
     lines += ["", "## The 12 s operating point (Fig. 4)", "",
-              "| Fleet | W1 | Mean travel time | How W1 was found |", "|---|---|---|---|"]
+              "| Fleet | W1 | Control-zone time (paper's) | Entry delay | Travel time (ours) | "
+              "How W1 was found |", "|---|---|---|---|---|---|"]
     for f in FLEETS:
         s = prices["search"][f]
-        lines.append(f"| {FLEET_LABELS[f]} | {s['w1']:g} | {s['mean_travel_time_s']:.2f} s | "
+        lines.append(f"| {FLEET_LABELS[f]} | {s['w1']:g} | {s[PAPER_TIME]:.2f} s | "
+                     f"{s['mean_delay_s']:.2f} s | {s[OUR_TIME]:.2f} s | "
                      f"{_md_escape(s['note'])} |")
     lines += ["", "| Period | Kind | Petrol p/L | Electricity GBP/MWh | CV p | sHEV p | "
               "sHEV SOC-corr. p | BEV p | Gap plain | Gap SOC-corr. |",
@@ -162,10 +190,160 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
               f"{stats['incomplete']}."]
     if stats["unsafe"]:
         lines += [""] + [f"- {_md_escape(u)}" for u in stats["unsafe"][:20]]
+    if sens is not None:
+        lines += ["", "## Sensitivity: a_max, t_δ, the sHEV's SOC term, the BEV's coefficients",
+                  ""]
+        lines += _sensitivity(setup, sens)
+        lines += _coefficient_notes(setup, rows, prices)
     lines += ["", "## Where we agree, where not, and why", ""] + _discussion(setup, trade, prices)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path
+
+
+def _span(xs: Sequence[float], fmt: str) -> str:
+    """"a … b" over ``xs`` (one value alone), "—" for none."""
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    if not xs:
+        return "—"
+    lo, hi = min(xs), max(xs)
+    return fmt.format(lo) if lo == hi else f"{fmt.format(lo)} … {fmt.format(hi)}"
+
+
+def _sensitivity(setup: Setup, sens: Mapping[str, Any]) -> list[str]:
+    """The a_max / t_δ table: fastest times, delays, and each gap claim (SOC-corrected)."""
+    labels = [c[0] for c in SENS_CLAIMS]
+    out = [f"sHEV and BEV over W1 {', '.join(f'{w:g}' for w in sens['w1_grid'])} and seeds "
+           f"{', '.join(map(str, sens['seeds']))}, one parameter changed at a time (the base "
+           "row of each is run on the same grid). Times: fastest mean control-zone time "
+           "(the paper's) / travel time (ours); delay: mean entry delay per CAV at the largest "
+           "W1. Gaps: SOC-corrected, read at the claim's control-zone time (± over seeds), "
+           "with the distance from the paper in pp; *: not reached, read at the nearest time "
+           "both fleets reach.", "",
+           "| Setting | sHEV fastest | BEV fastest | Delay sHEV / BEV | sHEV ΔSOC, plain vs "
+           "SOC-corr. (Oct 2022) | " + " | ".join(f"Gap {x}" for x in labels) + " |",
+           "|---|---|---|---|---|" + "---|" * len(labels)]
+    for r in sens["rows"]:
+        f = r["fastest"]
+        cells = []
+        for label in labels:
+            g = r["gaps"].get(label)
+            if g is None:
+                cells.append("—")
+                continue
+            sd = "" if g["sd"] is None or not math.isfinite(g["sd"]) else f" ± {100 * g['sd']:.0f}"
+            cells.append(f"{pct(g['gap'])}{sd} ({100 * g['distance']:+.0f} pp)"
+                         + ("" if g["reached"] else f"* {at(g)}"))
+        name = r["parameter"].split(".")[1]
+        dsoc = _span(r["shev_delta_soc"], "{:+.4f}")
+        plain_vs_soc = _span([100 * x for x in r["shev_plain_vs_soc"].get(OCT_2022, [])],
+                             "{:+.1f}")
+        out.append(f"| {name} = {r['value']:g}{' (base)' if r['base'] else ''} | "
+                   f"{f['shev'][PAPER_TIME]:.2f} / {f['shev'][OUR_TIME]:.2f} s | "
+                   f"{f['bev'][PAPER_TIME]:.2f} / {f['bev'][OUR_TIME]:.2f} s | "
+                   f"{r['delay_at_max_w1']['shev']:.2f} / {r['delay_at_max_w1']['bev']:.2f} s | "
+                   f"{dsoc}, {plain_vs_soc} % | "
+                   + " | ".join(cells) + " |")
+    amax = [r for r in sens["rows"] if r["parameter"] == "road.a_max_mps2"]
+    if amax:
+        best = min(amax, key=lambda r: max(r["fastest"][x][PAPER_TIME] for x in ("shev", "bev")))
+        t_best = max(best["fastest"][x][PAPER_TIME] for x in ("shev", "bev"))
+        out += ["", f"The fastest control-zone time both fleets reach is {t_best:.2f} s, at "
+                f"a_max = {best['value']:g} m/s². "
+                + (f"{CLAIM_TIME_S:g} s is out of reach at every a_max swept: it would take a "
+                   "faster fleet than the traction limit (up to the 6.5 m/s² tyre limit) and "
+                   "this traffic allow, i.e. less waiting behind and beside other CAVs (a "
+                   "smaller t_δ, or lighter traffic)." if t_best > CLAIM_TIME_S else
+                   f"{CLAIM_TIME_S:g} s is reached.")
+                + f" The default stays a_max = {setup.base.road.a_max_mps2:g} m/s² (0.31 g, "
+                "the mean acceleration of a car reaching 100 km/h in about 9 s, "
+                "`docs/models.md` §2.3): a larger value is a sensitivity, not a better "
+                "reading of the paper, which states none; the table shows how much of each "
+                "verdict rests on it."]
+    return out
+
+
+def _coefficient_notes(setup: Setup, rows: Sequence[Mapping[str, Any]],
+                       prices: Mapping[str, Any]) -> list[str]:
+    """What the CV coefficients and the charging efficiency do, for the same trips."""
+    out = [""]
+    cv = rows[0].get("data", {}) if rows else {}
+    m = cv.get("min_margin")
+    if m is not None and math.isfinite(m):
+        holds = (1 + m) * 0.8 > 1
+        out.append(
+            f"- **CV coefficients** (α0 = {setup.base.cv.idle_fuel_g_per_s:g} g/s, α1 = "
+            f"{setup.base.cv.fuel_g_per_kj:g} g/kJ, a Willans line chosen in `docs/costs.md`, "
+            "not fitted to a named model): both −20 % scale every CV cost by 0.8 for the same "
+            "trips (either alone by less), so the claim that the CV is dearest "
+            + ("survives" if holds else "fails") + f" −20 %: its smallest margin {pct(m)} "
+            f"{'exceeds' if holds else 'is below'} the 25 % it needs. The trips themselves "
+            "would change a little, as the CV's objective weighs fuel against time.")
+    g = prices["gaps"].get(OCT_2022)
+    if g:
+        eta = setup.cost_model.charging_efficiency
+        lo, hi = 0.85, 0.95
+        out.append(
+            f"- **Charging efficiency** (η = {eta:g}, chosen): the BEV's cost is ∝ 1/η, so "
+            "(1 + gap) ∝ η for the same trips; from η = "
+            f"{lo:g} to {hi:g} the ≈12 s Oct 2022 gap ({MEASURE_LABEL}) runs from "
+            f"{pct((1 + g[MEASURE]) * lo / eta - 1)} to {pct((1 + g[MEASURE]) * hi / eta - 1)} "
+            f"(at {eta:g}: {pct(g[MEASURE])}).")
+    out.append(
+        f"- **The BEV's regeneration limit** ({-setup.base.bev.motor_power_min_w / 1e3:g} kW, "
+        f"twice the sHEV's {-setup.base.shev.ss_power_min_w / 1e3:g} kW SS limit) and its loss "
+        f"coefficient β = {setup.base.bev.loss_coeff_per_w:g} 1/W are our choices "
+        "(`docs/costs.md`); the rows above at ±20 % show how much of every gap rests on them.")
+    return out
+
+
+def _time_ranges(setup: Setup, trade: Mapping[str, Any]) -> str:
+    span = {f: {t: x_span([(p[t], 0.0) for p in trade["curves"][f]]) for t in (PAPER_TIME,
+                                                                                OUR_TIME)}
+            for f in FLEETS}
+    delay = {f: [p["mean_delay_s"] for p in trade["curves"][f]] for f in FLEETS}
+    text = ("- **Times reached.** Mean control-zone times (the paper's measure) the W1 sweep "
+            "reaches: " + "; ".join(
+                f"{FLEET_LABELS[f]} {span[f][PAPER_TIME][0]:.2f}–{span[f][PAPER_TIME][1]:.2f} s"
+                for f in FLEETS)
+            + "; with the entry delays (our travel time): " + "; ".join(
+                f"{FLEET_LABELS[f]} {span[f][OUR_TIME][0]:.2f}–{span[f][OUR_TIME][1]:.2f} s"
+                for f in FLEETS)
+            + " (mean entry delay per CAV " + "; ".join(
+                f"{FLEET_LABELS[f]} {min(delay[f]):.2f}–{max(delay[f]):.2f} s" for f in FLEETS)
+            + f"). The traction limit a_max = {setup.base.road.a_max_mps2:g} m/s² (the paper "
+            f"states none) and the time gap t_δ = {setup.base.road.t_delta_s:g} s bound how fast "
+            "a fleet can go (see the sensitivity below).")
+    for t_claim in (CLAIM_TIME_S, TARGET_TIME_S):
+        slow = [FLEET_LABELS[f] for f in FLEETS if span[f][PAPER_TIME][0] > t_claim]
+        if slow:
+            text += (f" No W1 brings the {', '.join(slow)} to {t_claim:g} s: a claim at that "
+                     "time is read at the nearest time both fleets reach.")
+    return text
+
+
+def _soc_deficit(setup: Setup, prices: Mapping[str, Any], g: Mapping[str, float]) -> str:
+    """Why the plain sHEV cost is low: where eq. 27's quadratic W4 term settles."""
+    from signalfree.common.models import shev_a_soc_per_j
+
+    base = setup.base
+    lam_g = base.shev.fuel_g_per_kj / 1e3 / abs(shev_a_soc_per_j(base))  # g per unit SOC
+    w = base.weights
+    predicted = -w.fuel_per_g * lam_g / (2 * w.soc_dev) if w.soc_dev > 0 else math.nan
+    measured = prices["points"]["shev"].get("mean_delta_soc", math.nan)
+    return (
+        "- **The sHEV's battery.** Its trips end below their initial SOC: mean ΔSOC "
+        f"{measured:+.4f} at ≈12 s, so the plain fuel cost counts that charge as free (Oct 2022 "
+        f"gap {pct(g['plain'])} plain against {pct(g[MEASURE])} {MEASURE_LABEL}). The deficit "
+        "is where eq. 27's quadratic term itself settles: fuel saved by drawing ΔSOC is "
+        "λ·|ΔSOC| with λ = α_PS/|a_SOC| "
+        f"= {lam_g:.0f} g per unit SOC, and W3·λ·ΔSOC + W4·ΔSOC² is least at "
+        "ΔSOC = −W3·λ/(2·W4) "
+        f"= {predicted:+.4f} at W4 = {w.soc_dev:g} (`weights.soc_reference = \"trip\"`, so the "
+        f"square counts from the trip's initial SOC), {measured - predicted:+.4f} from the "
+        "measured value (the linear SOC fit of eq. 15 against the pack, and the trips' last "
+        "steps, `docs/models.md` §8). A larger W4 shrinks the deficit only as 1/W4; the "
+        "SOC-corrected cost charges it, and is the measure of every verdict.")
 
 
 def _discussion(setup: Setup, trade: Mapping[str, Any], prices: Mapping[str, Any]) -> list[str]:
@@ -185,45 +363,14 @@ def _discussion(setup: Setup, trade: Mapping[str, Any], prices: Mapping[str, Any
             "most the ratio between periods can agree.")
         g = prices["gaps"].get(OCT_2022)
         if g:
-            for kind, name in (("plain", "plain"), ("soc", "SOC-corrected")):
-                near = ("the 11.5 s claim (0 %)" if abs(g[kind]) < abs(g[kind] - 0.30)
-                        else "the 12 s claim (30 %)")
-                out.append(f"- At ≈12 s our Oct 2022 gap, {name}, is {pct(g[kind])}: nearer "
-                           f"{near} of the two Oct 2022 claims.")
-    span = {f: x_span([(p["mean_travel_time_s"], 0.0) for p in trade["curves"][f]])
-            for f in FLEETS}
-    fastest = max(lo for lo, _ in span.values())  # the fastest time every fleet reaches
-    text = ("- **Travel-time ranges.** Mean travel times the W1 sweep reaches: "
-            + "; ".join(f"{FLEET_LABELS[f]} {lo:.2f}–{hi:.2f} s" for f, (lo, hi) in span.items())
-            + f". The traction limit a_max = {setup.base.road.a_max_mps2:g} m/s² (the paper "
-            "states none) and the traffic's own delays bound how fast a fleet can go.")
-    if fastest > CLAIM_TIME_S:
-        text += (f" Not every fleet reaches the paper's {CLAIM_TIME_S:g} s (one fleet's fastest "
-                 f"mean is {fastest:.2f} s), so the {CLAIM_TIME_S:g} s rows are compared at the "
-                 "nearest time both the sHEV and the BEV reach.")
-    for f in FLEETS:
-        lo, hi = span[f]
-        if not lo <= TARGET_TIME_S <= hi:
-            text += (f" The {FLEET_LABELS[f]} never reaches {TARGET_TIME_S:g} s "
-                     f"({lo:.2f}–{hi:.2f} s): its ≈12 s point is its nearest grid point.")
-    out.append(text)
+            near = ("the 11.5 s claim (0 %)" if abs(g[MEASURE]) < abs(g[MEASURE] - 0.30)
+                    else "the 12 s claim (30 %)")
+            out.append(f"- At ≈12 s our Oct 2022 gap ({MEASURE_LABEL}) is {pct(g[MEASURE])}: "
+                       f"nearer {near} of the two Oct 2022 claims.")
+    out.append(_time_ranges(setup, trade))
     g = prices["gaps"].get(OCT_2022)
-    shev_span = span["shev"][1] - span["shev"][0]
-    others = min(span[f][1] - span[f][0] for f in ("cv", "bev"))
-    if g and g["soc"] > g["plain"] + 0.2:
-        out.append(
-            "- **The sHEV's battery.** Its objective counts the SOC deviation from the trip's "
-            "initial SOC (`weights.soc_reference = \"trip\"`, `docs/models.md` §8), yet its "
-            "trips still end below that SOC (a receding horizon keeps planning to win the "
-            "charge back at its end), so the plain fuel cost counts that energy as free: at "
-            "≈12 s the Oct 2022 gap is "
-            f"{pct(g['plain'])} plain against {pct(g['soc'])} SOC-corrected. "
-            "The SOC-corrected cost charges the fuel that puts the charge back and is the "
-            "fairer comparison with the BEV. With eq. 27 as printed (`soc_reference = "
-            "\"horizon\"`) the drain is about four times larger."
-            + (f" The sHEV also slows down less than the others when W1 falls (its curve spans "
-               f"{shev_span:.2f} s against at least {others:.2f} s for CV and BEV)."
-               if shev_span < 0.5 * others else ""))
+    if g:
+        out.append(_soc_deficit(setup, prices, g))
     out.append("- **Coefficients.** The CV (Willans line) and BEV (P_b = P_m + β P_m²) "
                "coefficients and the BEV charging efficiency are our documented choices "
                "(`docs/costs.md`, `common/params.py`), not the paper's, which it does not "
