@@ -264,16 +264,19 @@ def _check_tls(sec: NodeSecurity) -> None:
     from cryptography.exceptions import InvalidSignature
     from cryptography.hazmat.primitives import serialization
 
+    ca_pem = _read(sec.name, sec.ca_file)  # "missing" before "not a certificate"
+    cert_pem = _read(sec.name, sec.cert_file)
+    key_pem = _read(sec.name, sec.key_file)
     try:
-        ca = x509.load_pem_x509_certificate(_read(sec.name, sec.ca_file))
+        ca = x509.load_pem_x509_certificate(ca_pem)
     except ValueError:
         raise CredentialsError(sec.name, sec.ca_file, "not a PEM certificate") from None
     try:
-        cert = x509.load_pem_x509_certificate(_read(sec.name, sec.cert_file))
+        cert = x509.load_pem_x509_certificate(cert_pem)
     except ValueError:
         raise CredentialsError(sec.name, sec.cert_file, "not a PEM certificate") from None
     try:
-        key = serialization.load_pem_private_key(_read(sec.name, sec.key_file), password=None)
+        key = serialization.load_pem_private_key(key_pem, password=None)
     except (ValueError, TypeError):
         raise CredentialsError(sec.name, sec.key_file, "not an unencrypted PEM key") from None
     if key.public_key() != cert.public_key():
@@ -291,8 +294,9 @@ def _check_tls(sec: NodeSecurity) -> None:
 def credentials_of(sec: NodeSecurity) -> tuple[str, str]:
     """(user, password) of a node, from its ``credentials.json``."""
     path = sec.credentials_file
+    text = _read(sec.name, path)
     try:
-        data = json.loads(_read(sec.name, path))
+        data = json.loads(text)
         user, password = data["user"], data["password"]
         if not (isinstance(user, str) and isinstance(password, str) and password):
             raise ValueError("user and password must be non-empty strings")

@@ -203,9 +203,9 @@ def test_materials_round_trip_and_secrets_are_private(tmp_path):
 def test_missing_or_mismatched_files_name_the_node_and_the_file(tmp_path, damage, file, what):
     m = create_materials(tmp_path / "m", RUN, ["v1", "v2"], tls=True)
     damage(m.node("v1"))
-    with pytest.raises(CredentialsError, match=what) as err:
+    with pytest.raises(CredentialsError) as err:
         check_node(m.node("v1"))
-    assert str(err.value).startswith("v1: ") and file in str(err.value)
+    assert str(err.value).startswith("v1: ") and f"{file}: {what}" in str(err.value)
 
 
 def test_a_key_of_another_node_is_a_mismatch(tmp_path):
