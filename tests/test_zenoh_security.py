@@ -198,7 +198,7 @@ def test_materials_round_trip_and_secrets_are_private(tmp_path):
     (lambda n: n.key_file.unlink(), "key.pem", "missing"),
     (lambda n: n.cert_file.write_bytes(b"junk"), "cert.pem", "not a PEM certificate"),
     (lambda n: n.credentials_file.write_text(json.dumps({"user": "v2", "password": "x"})),
-     "credentials.json", "credentials of 'v2'"),
+     "credentials.json", "holds the credentials of 'v2'"),
 ])
 def test_missing_or_mismatched_files_name_the_node_and_the_file(tmp_path, damage, file, what):
     m = create_materials(tmp_path / "m", RUN, ["v1", "v2"], tls=True)
