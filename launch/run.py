@@ -524,8 +524,8 @@ def _open_mesh(config: RunConfig, stats: dict, materials=None):
     not connect in time."""
     from signalfree.launch.mesh import open_mesh
 
-    mesh = open_mesh(config.routers, config.run_id, timeout_s=config.mesh_timeout_s,
-                     security=materials)
+    secure = {} if materials is None else {"security": materials}
+    mesh = open_mesh(config.routers, config.run_id, timeout_s=config.mesh_timeout_s, **secure)
     stats["routers"] = mesh.endpoints
     stats["mesh_ready_s"] = mesh.ready_s
     return mesh
