@@ -79,12 +79,16 @@ class InMemoryBus:
     """A synchronous in-process bus: ``publish`` calls matching handlers before it returns.
 
     Delivery order is publish order, which makes single-process runs deterministic. Re-entrant
-    publishing from a handler is allowed (delivered depth-first).
+    publishing from a handler is allowed (delivered depth-first). A key's handlers are called
+    in subscription order. Subscriptions to a literal key (no ``*``) are indexed by it, so a
+    publish costs a dict look-up plus a regex match per wildcard subscription, whatever the
+    number of vehicles.
     """
 
     def __init__(self) -> None:
         self._lock = threading.RLock()
-        self._subs: dict[int, tuple[re.Pattern[str], Handler]] = {}
+        self._subs: dict[int, tuple[re.Pattern[str], Handler]] = {}  # wildcard subscriptions
+        self._exact: dict[str, dict[int, Handler]] = {}  # literal key -> {id: handler}
         self._tokens: dict[int, str] = {}
         self._watchers: dict[int, tuple[re.Pattern[str], KeyHandler, KeyHandler]] = {}
         self._next = 0
@@ -96,15 +100,31 @@ class InMemoryBus:
 
     def publish(self, key: str, payload: bytes) -> None:
         with self._lock:
-            targets = [h for (rx, h) in self._subs.values() if rx.match(key)]
-        for handler in targets:
+            targets = [(i, h) for i, (rx, h) in self._subs.items() if rx.match(key)]
+            exact = self._exact.get(key)
+            if exact:
+                targets.extend(exact.items())
+                targets.sort(key=lambda item: item[0])  # subscription order
+        for _, handler in targets:
             handler(key, bytes(payload))
 
     def subscribe(self, key_expr: str, handler: Handler) -> Handle:
         with self._lock:
             i = self._id()
-            self._subs[i] = (key_expr_regex(key_expr), handler)
-        return _Handle(lambda: self._subs.pop(i, None))
+            if "*" in key_expr:
+                self._subs[i] = (key_expr_regex(key_expr), handler)
+            else:
+                self._exact.setdefault(key_expr, {})[i] = handler
+        return _Handle(lambda: self._unsubscribe(i, key_expr))
+
+    def _unsubscribe(self, i: int, key_expr: str) -> None:
+        with self._lock:
+            self._subs.pop(i, None)
+            exact = self._exact.get(key_expr)
+            if exact is not None:
+                exact.pop(i, None)
+                if not exact:
+                    del self._exact[key_expr]
 
     def liveliness_token(self, key: str) -> Handle:
         with self._lock:
@@ -138,6 +158,7 @@ class InMemoryBus:
     def close(self) -> None:
         with self._lock:
             self._subs.clear()
+            self._exact.clear()
             self._watchers.clear()
             self._tokens.clear()
             self.closed = True

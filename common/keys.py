@@ -109,6 +109,11 @@ class RunKeys:
     def everything(self) -> str:
         return f"{self.prefix}/**"
 
+    def is_relay(self, key: str) -> bool:
+        """Whether ``key`` is a relay key of this run (``relay(vid)`` for some vid)."""
+        return key.endswith("/relay") and key.startswith(self.prefix + "/cav/") \
+            and key.count("/") == self.prefix.count("/") + 3
+
     def strip(self, key: str) -> str:
         """The key without the run prefix (``cav/v03/plan``): stable across runs."""
         p = self.prefix + "/"

@@ -238,5 +238,49 @@ def decode_message(data: bytes) -> _Message:
     return cls.from_dict(obj)
 
 
+class PlanStamp(msgspec.Struct, frozen=True):
+    """The few fields of a plan that progress and scheduling need: who, which step, when.
+
+    Decoded by :func:`plan_stamp` without building (or checking) the whole plan, for a
+    reader that only counts and schedules (the launcher) and never uses the plan itself."""
+
+    vid: str
+    k: int
+    t: float
+    status: str
+
+
+class MessageStamp(msgspec.Struct, frozen=True):
+    """A message's kind, schema and sim time ``t`` [s], decoded by :func:`message_stamp`."""
+
+    kind: str
+    schema: int
+    t: float
+
+
+_PLAN_STAMP = msgspec.msgpack.Decoder(PlanStamp)
+_MESSAGE_STAMP = msgspec.msgpack.Decoder(MessageStamp)
+
+
+def plan_stamp(data: bytes) -> PlanStamp:
+    """The :class:`PlanStamp` of an encoded plan (other fields skipped, not checked);
+    MessageError if the payload has no such fields. Use :meth:`PlanMessage.decode` for a plan
+    that is to be used."""
+    try:
+        return _PLAN_STAMP.decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError, TypeError) as exc:
+        raise MessageError(f"not a plan: {exc}") from exc
+
+
+def message_stamp(data: bytes) -> MessageStamp:
+    """The kind and ``t`` of an encoded message (other fields skipped, not checked);
+    MessageError if it has none. For copies of messages already checked elsewhere (the
+    coordinator's relays are byte-identical to plans it accepted)."""
+    try:
+        return _MESSAGE_STAMP.decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError, TypeError) as exc:
+        raise MessageError(f"not a message: {exc}") from exc
+
+
 def message_fields(cls: type[_Message]) -> list[str]:
     return list(cls.FIELDS)

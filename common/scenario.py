@@ -354,11 +354,39 @@ def _admit(arrivals: Sequence[_Arrival], road: RoadParams, body: BodyParams, rul
 
 # ----------------------------------------------------------------------------- construction
 
+def arrivals_within(duration_s: float, rate_veh_h_lane: float, seed: int = 1) -> int:
+    """How many arrivals :func:`generate` samples before sim time ``duration_s`` [s].
+
+    The arrival gaps are the same stream :func:`generate` draws (the first n gaps of a longer
+    draw are those of a shorter one), so ``generate(arrivals_within(D, R, s), R, seed=s)`` is
+    every arrival in [0, D): always at least the first, which is at t = 0.
+    """
+    duration = _number("duration_s", duration_s, minimum=0, strict_min=True)
+    rate = _number("rate_veh_h_lane", rate_veh_h_lane, minimum=0, strict_min=True)
+    seed = _integer("seed", seed, 0)
+    mean_gap_s = 3600.0 / (4.0 * rate)
+    size = max(16, int(1.5 * duration / mean_gap_s) + 16)
+    while True:
+        if size > 2 * MAX_VEHICLES:  # more than generate takes: say so without drawing them
+            return size
+        s_gap = np.random.SeedSequence(seed).spawn(4)[0]
+        gaps = np.random.default_rng(s_gap).exponential(mean_gap_s, size=size)
+        arrival = np.concatenate(([0.0], np.cumsum(gaps[1:])))
+        if arrival[-1] >= duration:  # the draw reaches past the duration: count inside it
+            return int(np.searchsorted(arrival, duration, side="left"))
+        size *= 2
+
+
 def generate(n_vehicles: int = 20, rate_veh_h_lane: float = 700.0, seed: int = 1,
              fleet: str = "mixed", road: RoadParams | None = None,
              body: BodyParams | None = None, entry_rule: str = "delay",
-             entry_margin_s: float = DEFAULT_ENTRY_MARGIN_S) -> Scenario:
+             entry_margin_s: float = DEFAULT_ENTRY_MARGIN_S, *,
+             duration_s: float | None = None) -> Scenario:
     """Sample a scenario as the paper's §4 describes.
+
+    ``duration_s`` (instead of ``n_vehicles``, which is then ignored): every arrival in
+    [0, duration_s) of sim time, :func:`arrivals_within`: hours of traffic for a continuous
+    run. Its first n arrivals are those of ``generate(n, ...)``.
 
     Arrivals are Poisson at ``rate_veh_h_lane`` on each of the four lanes — one process of
     rate 4R with a uniformly random direction per arrival — observed from the first arrival,
@@ -370,11 +398,15 @@ def generate(n_vehicles: int = 20, rate_veh_h_lane: float = 700.0, seed: int = 1
     """
     road = road or RoadParams()
     body = body or BodyParams()
-    n = _integer("n_vehicles", n_vehicles, 1)
-    if n > MAX_VEHICLES:
-        raise ConfigError(f"n_vehicles must be at most {MAX_VEHICLES}, got {n}")
     rate = _number("rate_veh_h_lane", rate_veh_h_lane, minimum=0, strict_min=True)
     seed = _integer("seed", seed, 0)
+    n = (_integer("n_vehicles", n_vehicles, 1) if duration_s is None
+         else arrivals_within(duration_s, rate, seed))
+    if n > MAX_VEHICLES and duration_s is None:
+        raise ConfigError(f"n_vehicles must be at most {MAX_VEHICLES}, got {n}")
+    if n > MAX_VEHICLES:
+        raise ConfigError(f"duration_s = {duration_s:g} s gives {n} arrivals or more, over the "
+                          f"{MAX_VEHICLES} vehicles a run takes")
     _choice("fleet", fleet, FLEETS)
     _choice("entry_rule", entry_rule, ENTRY_RULES)
     margin = _number("entry_margin_s", entry_margin_s, minimum=0)

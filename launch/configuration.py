@@ -13,8 +13,9 @@ Every command that takes parameters or traffic goes through here: ``run``, the n
 2. the ``--params FILE.toml`` file (tables ``road``, ``body``, ``shev``, ``cv``, ``bev``,
    ``weights``, ``solver``);
 3. the ``--scenario FILE.toml`` file: its ``[params]`` tables and its traffic keys;
-4. the command line: ``--set GROUP.KEY=VALUE`` for a parameter (repeatable), and ``--vehicles``,
-   ``--rate``, ``--seed``, ``--fleet`` for the traffic.
+4. the command line: ``--set GROUP.KEY=VALUE`` for a parameter (repeatable), and ``--vehicles``
+   or ``--duration`` (sim seconds of Poisson arrivals: a continuous run; not both), ``--rate``,
+   ``--seed``, ``--fleet`` for the traffic.
 
 A traffic flag given together with ``--scenario`` is an error naming both (the file says what
 the traffic is; two answers would be a guess). The traffic is sampled, or the file's vehicle
@@ -54,8 +55,9 @@ DEFAULT = "default"
 CLI_SET = "cli --set"
 # traffic flag (its dest) -> (its option string, the scenario file's key it stands for)
 TRAFFIC_FLAGS: Mapping[str, tuple[str, str]] = {
-    "vehicles": ("--vehicles", "n_vehicles"), "rate": ("--rate", "rate_veh_h_lane"),
-    "seed": ("--seed", "seed"), "fleet": ("--fleet", "fleet")}
+    "vehicles": ("--vehicles", "n_vehicles"), "duration": ("--duration", "duration_s"),
+    "rate": ("--rate", "rate_veh_h_lane"), "seed": ("--seed", "seed"),
+    "fleet": ("--fleet", "fleet")}
 
 
 @dataclass(frozen=True)
@@ -104,6 +106,9 @@ def add_arguments(parser: argparse.ArgumentParser, *, traffic: bool = True,
         d = TRAFFIC_DEFAULTS
         parser.add_argument("--vehicles", type=int, metavar="N",
                             help=f"number of CAVs (default {d['n_vehicles']})")
+        parser.add_argument("--duration", type=float, metavar="SECONDS",
+                            help="sim seconds of Poisson arrivals instead of a number of CAVs "
+                                 "(a continuous run; not with --vehicles)")
         parser.add_argument("--rate", type=float, metavar="VEH_H",
                             help=f"arrivals per lane [veh/h] (default {d['rate_veh_h_lane']:g})")
         parser.add_argument("--seed", type=int, help=f"sampling seed (default {d['seed']})")
@@ -125,22 +130,29 @@ def from_args(args: argparse.Namespace, *, traffic: bool = True) -> Configuratio
 def load(*, formulation: str = "corrected", params_file: str | Path | None = None,
          scenario_file: str | Path | None = None, settings: Sequence[str] = (),
          vehicles: int | None = None, rate: float | None = None, seed: int | None = None,
-         fleet: str | None = None, traffic: bool = True) -> Configuration:
+         fleet: str | None = None, duration: float | None = None,
+         traffic: bool = True) -> Configuration:
     """The final configuration; see the module docstring for the precedence.
 
     ``formulation``: a key of ``common.params.FORMULATIONS`` (``--formulation``).
     ``settings``: ``GROUP.KEY=VALUE`` strings (``--set``); VALUE is read as a TOML value, or
     taken as a bare string when it is not one (``solver.braking_bound=paper``). The traffic
-    arguments are the flags' values, None when not given. ``traffic=False``: no scenario
-    unless ``scenario_file``.
+    arguments are the flags' values, None when not given; ``duration`` [s of sim time] samples
+    every arrival before it (``common.scenario.arrivals_within``) instead of ``vehicles`` of
+    them, and the two together are an error. ``traffic=False``: no scenario unless
+    ``scenario_file``.
     """
     given = {name: value for name, value in
-             (("vehicles", vehicles), ("rate", rate), ("seed", seed), ("fleet", fleet))
+             (("vehicles", vehicles), ("duration", duration), ("rate", rate), ("seed", seed),
+              ("fleet", fleet))
              if value is not None}
     if given and not traffic:
         raise TypeError("traffic flags given to load(traffic=False)")
     if isinstance(settings, str):
         settings = [settings]
+    if vehicles is not None and duration is not None:
+        raise ConfigError("--vehicles and --duration: a run is sized by a number of CAVs or "
+                          "by a duration of arrivals; give one or the other")
     if scenario_file is not None and given:
         flags = ", ".join(TRAFFIC_FLAGS[name][0] for name in given)
         raise ConfigError(f"--scenario {scenario_file} and {flags}: the scenario file sets the "
@@ -182,10 +194,13 @@ def load(*, formulation: str = "corrected", params_file: str | Path | None = Non
             flag, key = TRAFFIC_FLAGS[name]
             values[key] = _check_flag(flag, value)
             traffic_sources[f"scenario.{key}"] = f"cli {flag}"
+        if duration is not None:  # the number of CAVs follows from the duration
+            traffic_sources["scenario.n_vehicles"] = "cli --duration"
         scenario = generate(values["n_vehicles"], values["rate_veh_h_lane"], seed=values["seed"],
                             fleet=values["fleet"], road=params.road, body=params.body,
                             entry_rule=values["entry_rule"],
-                            entry_margin_s=values["entry_margin_s"])
+                            entry_margin_s=values["entry_margin_s"],
+                            duration_s=values.get("duration_s"))
     return Configuration(params=params, scenario=scenario, sources={**sources, **traffic_sources})
 
 
@@ -250,6 +265,9 @@ def _check_flag(flag: str, value: Any) -> Any:
         raise ConfigError(f"{flag} must be a number, got {value!r}")
     if flag == "--vehicles" and not (isinstance(value, int) and 1 <= value <= MAX_VEHICLES):
         raise ConfigError(f"--vehicles must be an integer in [1, {MAX_VEHICLES}], got {value!r}")
+    if flag == "--duration" and not (isinstance(value, (int, float)) and math.isfinite(value)
+                                     and value > 0):
+        raise ConfigError(f"--duration must be a positive number of seconds, got {value!r}")
     if flag == "--rate" and not (isinstance(value, (int, float)) and math.isfinite(value)
                                  and value > 0):
         raise ConfigError(f"--rate must be a positive number, got {value!r}")
@@ -257,5 +275,5 @@ def _check_flag(flag: str, value: Any) -> Any:
         raise ConfigError(f"--seed must be an integer >= 0, got {value!r}")
     if flag == "--fleet" and value not in FLEETS:
         raise ConfigError(f"--fleet must be one of {', '.join(FLEETS)}, got {value!r}")
-    return float(value) if flag == "--rate" else value
+    return float(value) if flag in ("--rate", "--duration") else value
 

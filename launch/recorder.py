@@ -57,7 +57,14 @@ from signalfree.common.errors import (
     SignalfreeError,
 )
 from signalfree.common.keys import RunKeys, check_id
-from signalfree.common.messages import STATUS_EXIT, EventMessage, PlanMessage
+from signalfree.common.messages import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    STATUS_EXIT,
+    EventMessage,
+    PlanMessage,
+    message_stamp,
+)
 from signalfree.common.signals import SignalStop
 from signalfree.common.vocabulary import EventName
 from signalfree.common.zenoh_bus import ZenohBus
@@ -68,6 +75,7 @@ from signalfree.launch.recording import (
     META_SCENARIO,
     LogSetWriter,
     LogWriter,
+    MAX_PAYLOAD_BYTES,
     decode_payload,
 )
 
@@ -145,8 +153,11 @@ class Recorder:
     def _on_message(self, key: str, payload: bytes) -> None:
         wall = self._wall_ns()
         kind, t_ns, exit_vid, vanished_vid = UNDECODABLE, None, None, None
-        msg, reason = decode_payload(payload)
-        if msg is None:
+        stamp = self._relay_stamp(key, payload)
+        msg, reason = (None, None) if stamp is not None else decode_payload(payload)
+        if stamp is not None:  # a relayed copy: only its kind and t are needed
+            kind, t_ns = stamp
+        elif msg is None:
             log.warning("recording a payload on %s that readers skip: %s", key, reason)
         else:
             t_ns = _sim_ns(getattr(msg, "t", None))
@@ -179,6 +190,23 @@ class Recorder:
             if vanished_vid is not None:
                 self._vanished.add(vanished_vid)
             self._cond.notify_all()
+
+    def _relay_stamp(self, key: str, payload: bytes) -> tuple[str, int] | None:
+        """(kind, t [ns]) of a relayed copy, from its ``kind``, ``schema`` and ``t`` alone;
+        None for any other key, or a payload without them (then decoded in full, as every
+        reader does). A relay carries the same bytes as a plan (or event) the coordinator
+        has already accepted, recorded on its own key too, so decoding it again would check
+        nothing new, and 3/4 of a run's messages are relays."""
+        if not self.keys.is_relay(key) or len(payload) > MAX_PAYLOAD_BYTES:
+            return None
+        try:
+            stamp = message_stamp(payload)
+        except (MessageError, ValueError, TypeError, KeyError, OverflowError, RecursionError):
+            return None
+        t_ns = _sim_ns(stamp.t)
+        if t_ns is None or stamp.kind not in MESSAGE_TYPES or stamp.schema != SCHEMA_VERSION:
+            return None
+        return stamp.kind, t_ns
 
     # -- queries -----------------------------------------------------------------------
     @property
