@@ -38,6 +38,16 @@ new plan: it never misses one. If X vanishes (its liveliness token goes before i
 the "vanished" event is appended to I_X and sent to the dependents, so none of them waits
 forever.
 
+Forgetting (FIFO, the default order). The book holds what a future CAV can still need, not
+the whole run: a CAV that has finished (exited or vanished) and is no longer the last assigned
+CAV of any direction can never again be named h, q or p, and its dependents have had all of
+its plans, so it is forgotten at the next call that changes the book (not at once: its history
+may still be replayed to the CAV just assigned). So the per-CAV tables hold the CAVs announced
+and not finished, at most four last CAVs (one per direction), and a bounded window of forgotten
+vids (:data:`GONE_WINDOW`, kept to name the drop of a late message from one):
+:meth:`ExchangeBook.held` counts them. The roster itself (the schedule given up front) is not
+state and is kept. A reordering policy keeps every CAV (its order book may still name any).
+
 Ordering. With a roster (the expected (vid, t) of every CAV, from the scenario), a CAV is
 assigned only once every roster CAV with an earlier t has announced; assignments are then made
 in t order, however the announcements interleave in wall-clock time. Without a roster
@@ -60,6 +70,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
@@ -104,6 +115,8 @@ NOTE_EQUAL_TIMES = "equal_admission_times"  # Assumption 2 violated; tie broken 
 NOTE_TIME_INVERSION = "admission_time_inversion"  # real-time mode: receipt order != t order
 NOTE_K_GAP = "k_gap"  # a sender skipped steps; the plan is kept
 NOTE_REANNOUNCE = "reannounce"  # the same announcement again: the assignment is re-sent
+
+GONE_WINDOW = 256  # forgotten vids remembered, to drop a late message from one by its reason
 
 
 @dataclass(frozen=True)
@@ -197,10 +210,14 @@ class ExchangeBook:
         if not (roster_tol_s >= 0.0 and math.isfinite(roster_tol_s)):
             raise ConfigError(f"roster_tol_s must be a finite number >= 0, got {roster_tol_s!r}")
         self._tol = float(roster_tol_s)
-        self._cavs: dict[str, _Cav] = {}  # every accepted announcement, assigned or waiting
-        self._order: list[str] = []  # assigned vids; index + 1 = crossing order
+        self._cavs: dict[str, _Cav] = {}  # accepted announcements not forgotten yet
+        self._order: dict[str, int] = {}  # assigned vids held -> crossing order (in order)
+        self._n_assigned = 0  # assignments made (FIFO: the crossing order of the last one)
         self._last: dict[str, str] = {}  # direction -> last assigned vid of it
         self._last_t: float | None = None  # admission time of the last assigned CAV
+        self._last_vid: str | None = None
+        self._finished: set[str] = set()  # assigned vids that finished: forget when unnamed
+        self._gone: OrderedDict[str, str] = OrderedDict()  # forgotten vid -> how it ended
         self._roster: list[tuple[str, float]] | None = None
         self._roster_t: dict[str, float] = {}
         self._cursor = 0  # roster index of the next CAV to assign
@@ -209,6 +226,48 @@ class ExchangeBook:
         if roster is not None:
             self._roster = self._check_roster(roster)
             self._roster_t = dict(self._roster)
+
+    # -- forgetting ---------------------------------------------------------------------
+    def held(self) -> dict[str, int]:
+        """The size of each per-CAV table (tests bound them: live CAVs plus a constant)."""
+        return {"cavs": len(self._cavs), "order": len(self._order),
+                "finished": len(self._finished), "gone": len(self._gone),
+                "dependents": sum(len(c.dependents) for c in self._cavs.values()),
+                "history": sum(len(c.history) for c in self._cavs.values())}
+
+    def _collect(self) -> None:
+        """Forget every finished CAV that no direction names as its last any more (module
+        docstring, "Forgetting"). Called first by each method that changes the book."""
+        if not self._finished or self._crossing is not None:
+            return
+        named = set(self._last.values())
+        for vid in [v for v in self._finished if v not in named]:
+            self._finished.discard(vid)
+            cav = self._cavs.pop(vid)
+            self._order.pop(vid, None)
+            for pred in cav.preds or ():  # a predecessor still held no longer relays to it
+                held = self._cavs.get(pred)
+                if held is not None and vid in held.dependents:
+                    held.dependents.remove(vid)
+            self._gone[vid] = "vanished" if cav.vanished else "exited"
+            while len(self._gone) > GONE_WINDOW:
+                self._gone.popitem(last=False)
+
+    def _finish(self, vid: str) -> None:
+        if self._cavs[vid].assign is not None:
+            self._finished.add(vid)
+
+    def _forgotten(self, vid: str) -> str | None:
+        """How a forgotten CAV ended ("exited", "vanished", "assigned": roster mode, past the
+        window), or None if ``vid`` was never forgotten."""
+        if vid in self._gone:
+            return self._gone[vid]
+        if self._roster is not None and vid in self._roster_t and vid not in self._cavs \
+                and vid not in self._skipped:
+            nxt = self._roster[self._cursor] if self._cursor < len(self._roster) else None
+            if nxt is None or (self._roster_t[vid], vid) < (nxt[1], nxt[0]):
+                return "assigned"  # the cursor is past it: assigned, then forgotten
+        return None
 
     # -- roster -------------------------------------------------------------------------
     def _check_roster(self, roster: Sequence[tuple[str, float]]) -> list[tuple[str, float]]:
@@ -261,10 +320,15 @@ class ExchangeBook:
     # -- announcements ------------------------------------------------------------------
     def announce(self, msg: AnnounceMessage) -> AnnounceDecision:
         """Record an admission; return the assignments it releases (maybe none, maybe several)."""
+        self._collect()
         vid = msg.vid
         known = self._cavs.get(vid)
         if known is not None:
             return self._repeat(msg, known)
+        ended = self._forgotten(vid)
+        if ended is not None:
+            reason = DROP_NOT_IN_ROSTER if self._roster is not None else DROP_DUPLICATE_ANNOUNCE
+            return AnnounceDecision(vid, dropped=reason, detail=f"already {ended} (forgotten)")
         if self._roster is not None:
             if vid not in self._roster_t or vid in self._skipped:
                 why = "vanished before announcing" if vid in self._skipped else "not in the roster"
@@ -282,7 +346,7 @@ class ExchangeBook:
             notes.append(note)
             self._note(note)
             log.warning("%s announced t=%.6g s after %s with t=%.6g s (%s); assigned in "
-                        "receipt order", vid, msg.t, self._order[-1], self._last_t, note)
+                        "receipt order", vid, msg.t, self._last_vid, self._last_t, note)
         self._cavs[vid] = _Cav(msg)
         return AnnounceDecision(vid, assigned=(self._assign(vid),), notes=tuple(notes))
 
@@ -337,13 +401,16 @@ class ExchangeBook:
             ReassignMessage(vid=vid, order=order, direction=d, t=t, leader=hh, lateral=qq,
                             opposite=pp, policy=self.policy.name)
             for t, (hh, qq, pp) in sched[1:])
-        self._order.append(vid)
+        self._n_assigned += 1
+        self._order[vid] = order
         cav.assign = assign
         cav.preds = preds
         for x in self.sources(vid):
             self._cavs[x].dependents.append(vid)
         self._last[d] = vid
-        self._last_t = cav.announce.t
+        self._last_t, self._last_vid = cav.announce.t, vid
+        if cav.exited or cav.vanished:  # vanished while it waited for the roster
+            self._finish(vid)
         return assign
 
     def _assign(self, vid: str) -> AssignMessage:
@@ -354,15 +421,18 @@ class ExchangeBook:
                       key=lambda v: self._cavs[v].assign.order,  # type: ignore[union-attr]
                       default=None)
         preds = Predecessors(h=self._last.get(d), q=lateral, p=self._last.get(OPPOSITE[d]))
-        self._order.append(vid)
-        assign = AssignMessage(vid=vid, order=len(self._order), direction=d, t=cav.announce.t,
+        self._n_assigned += 1
+        self._order[vid] = self._n_assigned
+        assign = AssignMessage(vid=vid, order=self._n_assigned, direction=d, t=cav.announce.t,
                                leader=preds.h, lateral=preds.q, opposite=preds.p)
         cav.assign = assign
         cav.preds = preds
         for x in preds:
             self._cavs[x].dependents.append(vid)
         self._last[d] = vid
-        self._last_t = cav.announce.t
+        self._last_t, self._last_vid = cav.announce.t, vid
+        if cav.exited or cav.vanished:  # vanished while it waited for the roster
+            self._finish(vid)
         return assign
 
     # -- queries ------------------------------------------------------------------------
@@ -418,7 +488,9 @@ class ExchangeBook:
         return [] if cav is None else list(cav.history)
 
     def crossing_order(self) -> tuple[str, ...]:
-        return tuple(self._order)
+        """The assigned CAVs the book still holds, in crossing order (every assigned CAV
+        while none has been forgotten)."""
+        return tuple(sorted(self._order, key=self._order.__getitem__))
 
     def exited(self, vid: str) -> bool:
         cav = self._cavs.get(vid)
@@ -441,8 +513,12 @@ class ExchangeBook:
 
         ``payload`` is the plan's bytes as received: they are stored and relayed unchanged.
         """
+        self._collect()
         vid, k = plan.vid, plan.k
         cav = self._cavs.get(vid)
+        if cav is None and vid in self._gone:
+            reason = DROP_AFTER_VANISHED if self._gone[vid] == "vanished" else DROP_AFTER_EXIT
+            return RelayDecision(vid, k, dropped=reason, detail="its CAV was forgotten")
         if cav is None or cav.assign is None:
             return RelayDecision(vid, k, dropped=DROP_UNASSIGNED,
                                  detail="announced, waiting for roster predecessors"
@@ -487,6 +563,7 @@ class ExchangeBook:
         if cav is None or cav.exited or cav.vanished:
             return False
         cav.exited = True
+        self._finish(vid)
         return True
 
     # -- vanishing ----------------------------------------------------------------------
@@ -495,10 +572,12 @@ class ExchangeBook:
         exited or already vanished. A roster CAV that vanishes before announcing is taken off
         the roster (so later ones are not held back) and returns None too: see
         :meth:`vanished_unannounced`."""
+        self._collect()
         cav = self._cavs.get(vid)
         if cav is None or cav.exited or cav.vanished:
             return None
         cav.vanished = True
+        self._finish(vid)
         t = cav.last_t if cav.last_t is not None else cav.announce.t
         detail = {"k": cav.last_k, "plans": cav.n_plans, "announced": True,
                   "assigned": cav.assign is not None,
@@ -513,8 +592,9 @@ class ExchangeBook:
     def vanished_unannounced(self, vid: str) -> tuple[AssignMessage, ...] | None:
         """A roster CAV went away before announcing: skip it and return the assignments that
         this releases. None if ``vid`` is not such a CAV."""
+        self._collect()
         if self._roster is None or vid not in self._roster_t or vid in self._cavs \
-                or vid in self._skipped:
+                or vid in self._skipped or self._forgotten(vid) is not None:
             return None
         self._skipped.add(vid)
         return self._release()

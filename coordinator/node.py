@@ -225,6 +225,13 @@ class Coordinator:
         with self._lock:
             return self._book.crossing_order()
 
+    def held(self) -> dict[str, int]:
+        """The size of each per-CAV table (the books' ``ExchangeBook.held`` and this node's
+        liveliness and vanish-timer tables): bounded by the live CAVs plus a constant."""
+        with self._lock:
+            return {**self._book.held(), "alive": len(self._alive),
+                    "timers": len(self._timers)}
+
     def waiting_for(self) -> tuple[str, ...]:
         """Roster CAVs not yet announced that hold back the next assignment."""
         with self._lock:

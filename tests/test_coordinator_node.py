@@ -517,3 +517,53 @@ def test_over_real_zenoh_on_loopback() -> None:
             vanished = EventMessage.decode(wait_for(KEYS.relay("b"), 6)[-1])
             assert (vanished.event, vanished.vid, vanished.detail["k"]) == ("vanished", "a", 4)
             assert coordinator.counters.dropped == {}
+
+
+def test_state_stays_bounded_over_many_cavs(bus) -> None:
+    """400 CAVs, at most 6 alive at once (each started as an earlier one leaves): the books
+    hold the live CAVs, the last one per direction and a constant, never the whole run."""
+    import random
+
+    rng = random.Random(7)
+    n, window = 400, 6
+    dirs = [rng.choice("NESW") for _ in range(n)]
+    roster = [(f"c{i:03d}", float(i)) for i in range(n)]
+    coordinator, tap = start(bus, roster=roster)
+    live: list[Agent] = []
+    peak: dict[str, int] = {}
+    last_of: dict[str, str] = {}
+    for i, (vid, t) in enumerate(roster):
+        if len(live) == window:  # the oldest leaves: plans, exit, token gone
+            old = live.pop(0)
+            old.plan(1)
+            old.plan(2, status="exit")
+            old.vanish()
+        agent = Agent(bus, vid, dirs[i], t).go()
+        assert agent.assign is not None and agent.assign.order == i + 1
+        # its lane leader was forgotten by nobody: the leader's whole history is replayed
+        leader = last_of.get(dirs[i])
+        assert agent.assign.leader == leader
+        if leader is not None:
+            assert len([p for p in tap.relays(vid)
+                        if decode_message(p).vid == leader]) >= 1
+        agent.plan(0)
+        last_of[dirs[i]] = vid
+        live.append(agent)
+        for name, size in coordinator.held().items():
+            peak[name] = max(peak.get(name, 0), size)
+        tap.log.clear()  # the test's own tap must not be what grows
+    bound = window + 4 + 1  # live, one last per direction, one not yet collected
+    assert peak["cavs"] <= bound and peak["order"] <= bound, peak
+    assert peak["alive"] <= window + 1 and peak["timers"] == 0, peak
+    assert peak["history"] <= 3 * bound and peak["dependents"] <= 3 * bound, peak
+    assert peak["gone"] <= ex.GONE_WINDOW and peak["skipped"] == 0, peak
+    assert coordinator.counters.dropped == {}
+    # a late plan from a forgotten CAV is still dropped for what it is
+    j = n - 3 * window
+    vid, t = roster[j]
+    assert vid not in coordinator.crossing_order()  # forgotten
+    late = Agent(bus, vid, dirs[j], t)
+    late.assign = AssignMessage(vid=vid, order=j + 1, direction=dirs[j], t=t, leader=None,
+                                lateral=None, opposite=None)
+    late.plan(5)
+    assert coordinator.counters.dropped == {ex.DROP_AFTER_EXIT: 1}

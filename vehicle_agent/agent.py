@@ -38,7 +38,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from signalfree.common.bus import Bus
-from signalfree.common.errors import ConfigError, MessageError
+from signalfree.common.errors import MessageError
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import (
     STATUS_EXIT,
@@ -50,29 +50,13 @@ from signalfree.common.messages import (
     decode_message,
 )
 from signalfree.common.params import Params
-from signalfree.common.scenario import DEFAULT_ENTRY_MARGIN_S, Scenario
 from signalfree.common.vocabulary import DropReason, EventName
+from signalfree.vehicle_agent.config import AgentConfig, AgentSpec
 from signalfree.vehicle_agent.controller import VehicleController
 from signalfree.vehicle_agent.mpc import LocalMpc
 from signalfree.vehicle_agent.neighbours import PredecessorTrack, build_bounds, entry_hold
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class AgentSpec:
-    vid: str
-    vtype: str
-    direction: str
-    admit_s: float  # scheduled admission into the control zone [s] (the entry rule may hold it)
-    v0_mps: float
-    entry_margin_s: float = DEFAULT_ENTRY_MARGIN_S  # the scenario's margin over β(0) [s]
-
-    @classmethod
-    def of(cls, scenario: Scenario, vid: str) -> AgentSpec:
-        """The spec of the scenario's vehicle ``vid`` (KeyError if none), with its margin."""
-        v = scenario.vehicle(vid)
-        return cls(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps, scenario.entry_margin_s)
 
 
 @dataclass
@@ -293,29 +277,6 @@ class AgentCore:
 
 
 # -- the process --------------------------------------------------------------------------
-@dataclass(frozen=True)
-class AgentConfig:
-    """What one agent process needs (picklable: it crosses the fork server)."""
-
-    endpoint: str  # the router, tcp/127.0.0.1:<port>
-    run_id: str
-    spec: AgentSpec
-    params: dict  # Params.to_dict()
-    realtime: float | None = None  # speed-up over real time; None: deterministic sim time
-    wall_epoch_s: float = 0.0  # real time (time.time()) at sim time 0, for real-time mode
-    wait_timeout_s: float = 120.0  # [s wall] longest wait for a predecessor before giving up
-    allow_remote: bool = False  # the --allow-remote opt-in: an endpoint off 127.0.0.1
-    # Fault injection (tests): SIGKILL this process right after its plan of step k is handed
-    # to the bus, as a crash would; None: never. Whether that last plan leaves the process
-    # before the kill is up to Zenoh's transmit queue.
-    crash_at_k: int | None = None
-
-    def __post_init__(self) -> None:
-        k = self.crash_at_k
-        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
-            raise ConfigError(f"crash_at_k must be an integer >= 0 or None, got {k!r}")
-
-
 def main(config: AgentConfig) -> int:
     """Run one CAV until it has left the merging zone. 0: exited at L+S; 3: gave up waiting."""
     import time

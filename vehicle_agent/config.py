@@ -1,0 +1,56 @@
+"""What starts an agent: its CAV (:class:`AgentSpec`) and its process (:class:`AgentConfig`).
+
+Kept apart from ``vehicle_agent/agent.py`` so that a launcher can build and pickle them without
+importing the MPC (cvxpy): only the agent process itself needs that.
+
+Use::
+
+    spec = AgentSpec.of(scenario, "v03")
+    cfg = AgentConfig("tcp/127.0.0.1:7447", run_id, spec, params.to_dict())
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from signalfree.common.errors import ConfigError
+from signalfree.common.scenario import DEFAULT_ENTRY_MARGIN_S, Scenario
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    vid: str
+    vtype: str
+    direction: str
+    admit_s: float  # scheduled admission into the control zone [s] (the entry rule may hold it)
+    v0_mps: float
+    entry_margin_s: float = DEFAULT_ENTRY_MARGIN_S  # the scenario's margin over β(0) [s]
+
+    @classmethod
+    def of(cls, scenario: Scenario, vid: str) -> AgentSpec:
+        """The spec of the scenario's vehicle ``vid`` (KeyError if none), with its margin."""
+        v = scenario.vehicle(vid)
+        return cls(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps, scenario.entry_margin_s)
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """What one agent process needs (picklable: it crosses the fork server)."""
+
+    endpoint: str  # the router, tcp/127.0.0.1:<port>
+    run_id: str
+    spec: AgentSpec
+    params: dict  # Params.to_dict()
+    realtime: float | None = None  # speed-up over real time; None: deterministic sim time
+    wall_epoch_s: float = 0.0  # real time (time.time()) at sim time 0, for real-time mode
+    wait_timeout_s: float = 120.0  # [s wall] longest wait for a predecessor before giving up
+    allow_remote: bool = False  # the --allow-remote opt-in: an endpoint off 127.0.0.1
+    # Fault injection (tests): SIGKILL this process right after its plan of step k is handed
+    # to the bus, as a crash would; None: never. Whether that last plan leaves the process
+    # before the kill is up to Zenoh's transmit queue.
+    crash_at_k: int | None = None
+
+    def __post_init__(self) -> None:
+        k = self.crash_at_k
+        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
+            raise ConfigError(f"crash_at_k must be an integer >= 0 or None, got {k!r}")
