@@ -7,16 +7,19 @@ fleet) deterministically and writes one MCAP log. The pieces:
    ``signalfree.vehicle_agent.prewarm`` preloaded (cvxpy imported, one MPC per type built),
    before this process opens any Zenoh session. Every node is forked from it, so an agent is
    ready to solve within milliseconds of being started.
+   The last preload calls ``gc.freeze()`` (``launch/gc_freeze.py``).
 2. This process opens the router (a Python Zenoh session in router mode on a free
    ``tcp/127.0.0.1`` port, multicast scouting off) and a client session for progress. With
    ``--routers N`` it opens N linked routers instead (``launch/mesh.py``: a star on loopback,
    standing in for N hosts) and waits until every router sees every other one (liveliness
    tokens and data probes; after 30 s: one line, exit code 3); the recorder, the coordinator
    and this process use router 0, the agents the others, round-robin.
-3. The recorder, then the agents, then the coordinator are started (in real-time mode the
-   coordinator before the agents); each waits for readiness through liveliness tokens, never
-   a sleep (agents announce themselves only once the coordinator's token is there, so none of
-   them solves while the others are still starting).
+3. The recorder, then the coordinator are started, each waited for through its liveliness
+   token, never a sleep. Then the agents are started over the run, each shortly before its
+   CAV is admitted, and reaped once it has left (``launch/supervisor.py`` has the start
+   trigger of each time mode): only the CAVs in the control zone and a small lead have a
+   process at any time, so hours of traffic run in flat memory. An agent announces itself
+   once the coordinator's token is there.
 4. Agents exit after L+S; the recorder closes the log once every CAV's end is recorded (its
    exit plan, or the coordinator's ``vanished`` event for one that crashed).
 5. The summary is computed from the log itself (``launch/analysis/summary.py``, on the log's
@@ -43,10 +46,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from signalfree.launch.mesh import MESH_TIMEOUT_S
+from signalfree.launch.supervisor import DEFAULT_LEAD_S, AgentSupervisor
 
 log = logging.getLogger(__name__)
 
 RECORDER_END_TIMEOUT_S = 60.0  # [s wall] safety net for the recorder's own stop
+START_MARGIN_WALL_S = 2.0  # [s wall] real time: from the launch to sim time 0
 
 BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
             "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
@@ -80,6 +85,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="N linked routers on loopback, standing in for N hosts (1..8, "
                         "default 1): coordinator and recorder on the first, the agents "
                         "round-robin on the others (launch/mesh.py)")
+    p.add_argument("--start-lead", type=float, default=DEFAULT_LEAD_S, metavar="SECONDS",
+                   help="start each agent this many sim seconds before its CAV is admitted "
+                        f"(default {DEFAULT_LEAD_S:g}; docs/run.md, 'Agent processes')")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -104,6 +112,9 @@ class RunConfig:
     measure_relay: bool = False  # benchmarks: receipt time of every plan and of its relays
     routers: int = 1  # linked routers on loopback (launch/mesh.py), 1..8
     mesh_timeout_s: float = MESH_TIMEOUT_S  # [s wall] wait for the mesh, then exit code 3
+    start_lead_s: float = DEFAULT_LEAD_S  # [s sim] an agent starts this far before admission
+    # benchmarks: called with the AgentSupervisor on every turn of the launcher's loop
+    observer: object = None
     sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
     max_log_duration_s: float | None = None  # [s of log time] RecorderConfig's, splits the log
     max_log_size_mb: float | None = None  # [MB] RecorderConfig's
@@ -122,6 +133,8 @@ def build_config(args: argparse.Namespace) -> RunConfig:
         raise ConfigError(f"--timeout must be a positive number of seconds, got {args.timeout}")
     if args.foxglove is not None and not 1 <= args.foxglove <= 65535:
         raise ConfigError(f"--foxglove PORT must be in [1, 65535], got {args.foxglove}")
+    if not (math.isfinite(args.start_lead) and args.start_lead >= 0):
+        raise ConfigError(f"--start-lead must be a number of seconds >= 0, got {args.start_lead}")
     run_id = new_run_id()
     out = args.out or Path(f"signalfree-{run_id}.mcap")
     if out.is_dir():
@@ -143,7 +156,7 @@ def build_config(args: argparse.Namespace) -> RunConfig:
                      args.price, args.timeout, not args.no_progress and not args.json,
                      args.foxglove, args.overwrite, sources=dict(configuration.sources),
                      routers=check_router_count(args.routers), order=args.order,
-                     **split_limits(args))
+                     start_lead_s=args.start_lead, **split_limits(args))
 
 
 def print_config(config: RunConfig) -> None:
@@ -233,12 +246,13 @@ def _recorder_target(cfg) -> None:
 class _Watch:
     """What the launcher sees on the bus: readiness tokens and progress."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, measure_relay: bool = False) -> None:
         self.cond = threading.Condition()
         self.alive: set[str] = set()
         self.plans = 0
-        self.exits: set[str] = set()
-        self.on_plan = None
+        self.exits = 0  # exit plans seen
+        self.on_stamp = None  # called with each plan's PlanStamp, outside the lock
+        self.measure_relay = measure_relay
         self.seen_at: dict[tuple[str, int], float] = {}  # (vid, k) -> wall time a plan arrived
         self.relay_latency_s: list[float] = []
 
@@ -253,28 +267,31 @@ class _Watch:
             self.cond.notify_all()
 
     def plan(self, key: str, payload: bytes) -> None:
-        from signalfree.common.messages import STATUS_EXIT, MessageError, PlanMessage
+        """A plan: only its stamp (vid, k, t, status) is decoded; the launcher never uses the
+        plan itself (the coordinator and the recorder check it)."""
+        from signalfree.common.messages import STATUS_EXIT, MessageError, plan_stamp
 
         try:
-            msg = PlanMessage.decode(payload)
+            stamp = plan_stamp(payload)
         except MessageError:
             return
+        if self.on_stamp is not None:  # before the notify: the loop then sees the new state
+            self.on_stamp(stamp)
         with self.cond:
             self.plans += 1
-            self.seen_at[(msg.vid, msg.k)] = time.perf_counter()
-            if msg.status == STATUS_EXIT:
-                self.exits.add(msg.vid)
+            if self.measure_relay:
+                self.seen_at[(stamp.vid, stamp.k)] = time.perf_counter()
+            if stamp.status == STATUS_EXIT:
+                self.exits += 1
             self.cond.notify_all()
-        if self.on_plan is not None:
-            self.on_plan(msg)
 
     def relay(self, key: str, payload: bytes) -> None:
         """A relayed copy: its delay after the original plan arrived here (benchmarks)."""
-        from signalfree.common.messages import MessageError, PlanMessage
+        from signalfree.common.messages import MessageError, plan_stamp
 
         now = time.perf_counter()
         try:
-            msg = PlanMessage.decode(payload)
+            msg = plan_stamp(payload)
         except MessageError:
             return
         with self.cond:
@@ -297,9 +314,11 @@ def main(config: RunConfig) -> tuple[dict, int]:
     ctx = mp.get_context("forkserver")
     # preloaded in the server: cvxpy and the built MPCs, and the zenoh module (imported only:
     # no session exists in the server, each child opens its own after the fork)
+    # and, last, gc.freeze(): what the server holds is never collected in a child
     ctx.set_forkserver_preload(["signalfree.vehicle_agent.prewarm",
                                 "signalfree.vehicle_agent.agent", "signalfree.common.zenoh_bus",
-                                "signalfree.coordinator.node", "signalfree.launch.recorder"])
+                                "signalfree.coordinator.node", "signalfree.launch.recorder",
+                                "signalfree.launch.gc_freeze"])
     from multiprocessing import forkserver
 
     t_launch = time.perf_counter()
@@ -314,7 +333,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
     from signalfree.launch.analysis.prices import price
     from signalfree.launch.analysis.run_metadata import params_record, scenario_record
     from signalfree.launch.recorder import RecorderConfig
-    from signalfree.vehicle_agent.agent import AgentConfig, AgentSpec
+    from signalfree.vehicle_agent.config import AgentConfig, AgentSpec
 
     sc, params = config.scenario, config.params
     keys = RunKeys(config.run_id)
@@ -322,8 +341,9 @@ def main(config: RunConfig) -> tuple[dict, int]:
     n = len(sc.vehicles)
     stats: dict = {"forkserver_s": t_forkserver}
     procs: dict[str, mp.process.BaseProcess] = {}
-    watch = _Watch()
+    watch = _Watch(measure_relay=config.measure_relay)
     progress = None
+    supervisor = None
     code = 0
     with _open_mesh(config, stats) as mesh, \
             ZenohBus.open(client_config(mesh.hub.endpoint)) as bus:
@@ -351,62 +371,55 @@ def main(config: RunConfig) -> tuple[dict, int]:
             procs["recorder"].start()
             if not watch.wait(lambda: keys.recorder_alive() in watch.alive, 30.0):
                 raise SignalfreeError("the recorder did not become ready")
-            if config.progress:
-                from tqdm import tqdm
-
-                progress = tqdm(total=n * (params.road.exit_step + 1), unit="step",
-                                desc="signalfree run", file=sys.stderr, leave=False,
-                                disable=None)  # None: off when stderr is not a terminal
-                watch.on_plan = lambda msg: progress.update(1)
+            # the coordinator first: agents start over the run and announce once it is up
             roster = None if config.realtime else tuple(sc.roster())
             coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
                                           roster=roster, log_level="WARNING",
                                           order=config.order,
                                           road=params.to_dict()["road"])
-            if config.realtime:
-                # Real time: the coordinator first, so that each agent announces at its own
-                # admission time (or, when the machine is too slow for the pace, as soon as it
-                # is ready: agents start one by one in admission order, so announcements still
-                # arrive in that order and the crossing order stays the admission order).
-                _start_coordinator(ctx, procs, coord_cfg, watch, keys)
-            # real time: sim time 0 is once every agent is likely up (they start one by one)
-            epoch = time.time() + 1.0 + 0.3 * n if config.realtime else 0.0
+            _start_coordinator(ctx, procs, coord_cfg, watch, keys)
+            # real time: sim time 0 a little after now, so the first agents are up by then
+            epoch = time.time() + START_MARGIN_WALL_S if config.realtime else 0.0
             params_dict = params.to_dict()
-            ready_s = []
-            # one after the other, each once the previous one is ready: twenty sessions
-            # opening at once on two cores would only slow every one of them down
-            for v in sc.vehicles:
-                spec = AgentSpec.of(sc, v.vid)
-                cfg = AgentConfig(agent_endpoints[v.vid], config.run_id, spec, params_dict,
-                                  config.realtime, epoch,
-                                  crash_at_k=config.kill_after.get(v.vid))
-                p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{v.vid}")
-                t0 = time.perf_counter()
+
+            def start_agent(vid: str):
+                cfg = AgentConfig(agent_endpoints[vid], config.run_id, AgentSpec.of(sc, vid),
+                                  params_dict, config.realtime, epoch,
+                                  crash_at_k=config.kill_after.get(vid))
+                p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{vid}")
                 p.start()
-                procs[v.vid] = p
-                key = keys.alive(v.vid)
-                if watch.wait(lambda: key in watch.alive or v.vid in watch.exits
-                              or not p.is_alive(), 30.0):
-                    ready_s.append(time.perf_counter() - t0)
-            stats["agent_ready_s"] = ready_s
-            if not config.realtime:
-                # deterministic: agents announce themselves once the coordinator's token is
-                # there, so none of them solves while the others are still starting
-                _start_coordinator(ctx, procs, coord_cfg, watch, keys)
+                if config.realtime:
+                    # Real time: each agent ready before the next starts, so that agents
+                    # that are late for their admission (a machine too slow for the pace)
+                    # still announce in admission order, the crossing order the coordinator
+                    # gives in receipt order. Deterministic mode needs no wait: the roster
+                    # orders the announcements.
+                    key = keys.alive(vid)
+                    watch.wait(lambda: key in watch.alive or not p.is_alive(), 30.0)
+                return p
+
+            supervisor = AgentSupervisor(sc.roster(), start_agent,
+                                         lead_s=_start_lead_s(config),
+                                         realtime=config.realtime, wall_epoch_s=epoch)
+            watch.on_stamp = supervisor.observe
+            if config.progress:
+                progress = _progress_bar(n * (params.road.exit_step + 1))
+            killer = None
             if config.kill_recorder_at_plans is not None:
-                stats["killed_recorder"] = _kill_recorder_once_logged(
-                    watch, procs["recorder"], config.out, n, config.kill_recorder_at_plans,
-                    config.timeout_s)
-            deadline = time.monotonic() + config.timeout_s
-            for vid in [v.vid for v in sc.vehicles]:
-                procs[vid].join(max(0.0, deadline - time.monotonic()))
-            hung = [v for v in procs if v not in ("recorder", "coordinator")
-                    and procs[v].is_alive()]
+                killer = _in_thread(lambda: stats.__setitem__(
+                    "killed_recorder", _kill_recorder_once_logged(
+                        watch, procs["recorder"], config.out, n,
+                        config.kill_recorder_at_plans, config.timeout_s)))
+            hung = _supervise_agents(supervisor, watch, progress, config.timeout_s,
+                                     config.observer)
+            if killer is not None:
+                killer.join(config.timeout_s)
+            stats["agents"] = supervisor.stats()
             if hung:
                 code = 3
                 log.error("agents still running at the timeout: %s", hung)
-            failed = {v: procs[v].exitcode for v in procs
-                      if v not in ("recorder", "coordinator") and procs[v].exitcode not in (0,)}
+            failed = {v: c for v, c in supervisor.exitcodes.items() if c != 0}
+            failed.update({v: None for v in hung})
             stats["agent_exitcodes"] = failed
             # the recorder stops by itself once every CAV's end is recorded: its exit plan, or
             # the coordinator's "vanished" event; the wait is only a safety net
@@ -420,6 +433,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
         finally:
             if progress is not None:
                 progress.close()
+            if supervisor is not None:  # agents still running after an error or the timeout
+                procs.update(supervisor.running())
             for name, p in procs.items():
                 if p.is_alive() and name != "recorder":
                     p.terminate()
@@ -435,7 +450,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
     summary = summarise_log(config.out, price(config.price_period))
     summary["run"] = {"run_id": config.run_id, "mode": mode, "log": str(config.out),
                       "wall_s": stats["wall_s"], "agent_exitcodes": stats.get("agent_exitcodes"),
-                      "agent_ready_s_max": max(stats.get("agent_ready_s") or [0.0])}
+                      "agent_processes": stats.get("agents")}
     summary["_stats"] = stats
     if code == 0:
         if not summary["safety"]["ok"]:
@@ -460,6 +475,58 @@ def _agent_endpoints(mesh, scenario) -> dict[str, str]:
     """{vid: the endpoint of the router its agent connects to}: round-robin in scenario
     order over the routers other than the hub (``mesh.agent_router``)."""
     return {v.vid: mesh.agent_endpoint(i) for i, v in enumerate(scenario.vehicles)}
+def _supervise_agents(supervisor, watch: _Watch, progress, timeout_s: float,
+                      observer=None) -> list[str]:
+    """Start and reap the agents (``launch/supervisor.py``) until every CAV is done or
+    ``timeout_s`` [s wall] has passed; return the vids still running then. Woken by every
+    plan and liveliness change, with the supervisor's own poll interval as a safety net."""
+    deadline = time.monotonic() + timeout_s
+    seen = -1
+    while True:
+        supervisor.start_due()
+        supervisor.reap()
+        if observer is not None:
+            observer(supervisor)
+        if supervisor.finished:
+            return []
+        if time.monotonic() >= deadline:
+            return sorted(supervisor.running())
+        with watch.cond:
+            if watch.plans == seen:
+                watch.cond.wait(min(supervisor.wake_in_s(),
+                                    max(0.0, deadline - time.monotonic())))
+            plans = watch.plans
+        if progress is not None and plans != seen:
+            progress.update(plans - max(seen, 0))
+            progress.set_postfix_str(_progress_note(supervisor), refresh=False)
+        seen = plans
+
+
+def _start_lead_s(config: RunConfig) -> float:
+    """The agents' start lead [s sim]. A reordering crossing-order policy may give a CAV a
+    predecessor that arrives after it, and its coordinator waits for later announcements
+    before an order is final: every agent is then started at once (an infinite lead), as
+    the start trigger assumes the crossing order is the admission order."""
+    return config.start_lead_s if config.order == "fifo" else math.inf
+
+
+def _progress_note(supervisor) -> str:
+    rate = supervisor.served_rate_veh_h()
+    return (f"live {supervisor.live}, served {supervisor.served}"
+            + ("" if rate is None else f" ({rate:.0f} veh/h)"))
+
+
+def _progress_bar(total: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="step", desc="signalfree run", file=sys.stderr, leave=False,
+                disable=None)  # None: off when stderr is not a terminal
+
+
+def _in_thread(fn) -> threading.Thread:
+    thread = threading.Thread(target=fn, daemon=True)
+    thread.start()
+    return thread
 
 
 def summarise_log(path: Path, price_point) -> dict:
@@ -492,9 +559,9 @@ def _kill_recorder_once_logged(watch: _Watch, recorder, path: Path, n_cavs: int,
     while True:
         with watch.cond:
             # a new plan, or none will come any more (every exit seen), or the safety timeout
-            watch.cond.wait_for(lambda: watch.plans > seen or len(watch.exits) >= n_cavs,
+            watch.cond.wait_for(lambda: watch.plans > seen or watch.exits >= n_cavs,
                                 timeout=max(0.0, deadline - time.monotonic()))
-            seen, finished = watch.plans, len(watch.exits) >= n_cavs
+            seen, finished = watch.plans, watch.exits >= n_cavs
         try:
             now_size = path.stat().st_size
         except FileNotFoundError:
