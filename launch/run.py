@@ -207,6 +207,10 @@ def command(args: argparse.Namespace) -> int:
         print(json.dumps(summary, sort_keys=True))
     else:
         print(format_summary(summary))
+        agents = (summary.get("run") or {}).get("agent_processes")
+        if agents:
+            print(f"agent processes: peak {agents['live_peak']} alive at once, mean "
+                  f"{agents['live_mean']:.1f} over the wall time ({agents['agents']} CAVs)")
         print(f"log: {config.out}")
     return code
 

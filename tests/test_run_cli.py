@@ -30,6 +30,12 @@ def test_print_config_shows_loopback_zenoh_without_multicast(capsys):
     (["run", "--params", "."], "."),
     (["run", "--out", "no/such/folder/x.mcap"], "no such folder"),
     (["run", "--out", "."], "directory"),
+    (["run", "--duration", "0"], "--duration"),
+    (["run", "--duration", "-60"], "--duration"),
+    (["run", "--duration", "nan"], "--duration"),
+    (["run", "--duration", "60", "--vehicles", "10"], "--duration"),
+    (["run", "--start-lead", "-1"], "--start-lead"),
+    (["run", "--duration", "1e12"], "--duration"),
 ])
 def test_bad_arguments_exit_2_with_a_clear_line(capsys, argv, needle):
     assert main(argv + ["--print-config"]) == 2
@@ -77,3 +83,19 @@ def test_realtime_run_is_safe(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert code == 0 and summary["safety"]["ok"]
     assert summary["run"]["mode"] == "wall" and summary["vehicles"] == 4
+
+
+def test_duration_samples_every_arrival_before_it(capsys):
+    assert main(["run", "--duration", "120", "--rate", "700", "--print-config"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    arrivals = [v["arrival_s"] for v in cfg["scenario"]["vehicles"]]
+    assert max(arrivals) < 120.0 and len(arrivals) > 60  # ~93 expected at 4 x 700 veh/h
+    assert cfg["sources"]["scenario.n_vehicles"] == "cli --duration"
+
+
+def test_duration_with_a_scenario_file_is_an_error(tmp_path, capsys):
+    sc = tmp_path / "s.toml"
+    sc.write_text("n_vehicles = 4\n")
+    assert main(["run", "--scenario", str(sc), "--duration", "60", "--print-config"]) == 2
+    err = capsys.readouterr().err
+    assert "--duration" in err and "--scenario" in err and "Traceback" not in err

@@ -176,3 +176,20 @@ def test_formulation_paper_reproduces_the_loose_relaxation(tmp_path, capsys):
         warnings = log.assessment().verdict.warnings
     assert sum(g > 1e-2 for g in gaps) >= 0.05 * len(gaps)
     assert any(w.kind == "relax_gap" for w in warnings)
+
+
+def test_agents_start_shortly_before_arrival_and_results_do_not_change(tmp_path):
+    """Sparse traffic, a short lead: never all ten agents alive at once, and the applied
+    states are bit-identical to a run that starts every agent at once (an infinite lead)."""
+    sc = generate(10, 200, 5, "mixed", P.road, P.body)
+    results = {}
+    for name, lead in (("late", 0.5), ("all", 1e9)):
+        out = tmp_path / f"{name}.mcap"
+        summary, code = main(RunConfig(sc, P, out, f"lead{name}", progress=False,
+                                       timeout_s=300, start_lead_s=lead))
+        assert code == 0 and summary["completed"] == 10
+        results[name] = (summary["run"]["agent_processes"], applied(plans_of(out)))
+    late, everyone = results["late"][0], results["all"][0]
+    assert late["live_peak"] < 10 and late["reaped"] == 10
+    assert everyone["live_peak"] == 10
+    assert results["late"][1] == results["all"][1]

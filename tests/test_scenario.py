@@ -383,3 +383,20 @@ def test_dump_toml_of_a_value_toml_cannot_hold_is_a_config_error():
                        param_overrides={"road": {"t_delta_s": None}})
     with pytest.raises(ConfigError, match="TOML"):
         dump_toml(sc)
+
+
+def test_duration_samples_every_arrival_before_it_and_extends_the_shorter_run() -> None:
+    from signalfree.common.scenario import arrivals_within
+
+    for duration, rate, seed in ((600.0, 700.0, 1), (90.0, 300.0, 4), (3600.0, 700.0, 2)):
+        n = arrivals_within(duration, rate, seed)
+        sc = generate(rate_veh_h_lane=rate, seed=seed, duration_s=duration)
+        arrivals = sorted(v.arrival_s for v in sc.vehicles)
+        assert len(arrivals) == n and arrivals[0] == 0.0 and arrivals[-1] < duration
+        longer = sorted(v.arrival_s for v in generate(n + 1, rate, seed).vehicles)
+        assert longer[:n] == arrivals and longer[n] >= duration  # none left out
+        assert abs(n - 4 * rate * duration / 3600) < 5 * (4 * rate * duration / 3600) ** 0.5
+    assert arrivals_within(1e-9, 700.0) == 1  # the first arrival is at t = 0
+    for bad in (0.0, -5.0, float("inf"), True):
+        with pytest.raises(ConfigError):
+            arrivals_within(bad, 700.0)

@@ -2,7 +2,9 @@
 
 The verdict, travel times and costs are the assessment's (``assessment.py``), the same that
 ``audit`` and the other log commands report; the summary adds solve statistics, plan
-statuses, relaxation tightness and the dropped-message counts from the run's events.
+statuses, relaxation tightness, the dropped-message counts from the run's events, and the
+traffic served (:func:`traffic_served`: the rate of arrivals served and the live CAVs, in sim
+time, so a deterministic run reports the same numbers every time).
 
 Use::
 
@@ -24,6 +26,35 @@ from signalfree.launch.analysis.assessment import Assessment, status_counts
 def _percentile(values: Iterable[float], q: float) -> float:
     arr = np.asarray(list(values), dtype=float)
     return float(np.percentile(arr, q)) if arr.size else 0.0
+
+
+def traffic_served(travel: Iterable[Any]) -> dict[str, Any]:
+    """The rate of arrivals served and the CAVs live at once, from completed trips.
+
+    A CAV is live from its arrival at s = 0 (a CAV held at the entry counts) to its exit past
+    L+S, in sim time. Over the span from the first arrival to the last exit:
+    ``served_rate_veh_h`` = trips completed per hour (``_lane``: per lane, of four),
+    ``live_peak`` = most CAVs live at once, ``live_mean`` = their time-average.
+    """
+    spans = sorted((t.arrival_s, t.exit_s) for t in travel)
+    out: dict[str, Any] = {"served": len(spans), "span_s": 0.0, "served_rate_veh_h": None,
+                           "served_rate_veh_h_lane": None, "live_peak": 0, "live_mean": None}
+    if not spans:
+        return out
+    start, end = spans[0][0], max(e for _, e in spans)
+    span = end - start
+    edges = sorted([(a, 1) for a, _ in spans] + [(e, -1) for _, e in spans],
+                   key=lambda x: (x[0], x[1]))  # an exit before an arrival at the same t
+    live = peak = 0
+    for _, step in edges:
+        live += step
+        peak = max(peak, live)
+    out.update(span_s=span, live_peak=peak)
+    if span > 0:
+        rate = 3600.0 * len(spans) / span
+        out.update(served_rate_veh_h=rate, served_rate_veh_h_lane=rate / 4.0,
+                   live_mean=sum(e - a for a, e in spans) / span)
+    return out
 
 
 def summarise(a: Assessment, *, dropped: Mapping[str, int] | None = None,
@@ -63,6 +94,7 @@ def summarise(a: Assessment, *, dropped: Mapping[str, int] | None = None,
         "delayed_entries": delayed,
         "dropped_messages": dict(sorted((dropped or {}).items())),
         "processes": len({p for t in trips.values() for p in t.pids}),
+        "traffic": traffic_served(a.travel.values()),
         "log_truncated": log_truncated,
         "safety": whole["verdict"],
     }
@@ -100,6 +132,12 @@ def format_summary(s: Mapping[str, Any]) -> str:
     d = s["delayed_entries"]
     lines.append(f"delayed entries: {len(d)}" + ("" if not d else " (" + ", ".join(
         f"{e['vid']} +{e['entry_delay_s']:.2f} s" for e in d) + ")"))
+    tr = s.get("traffic")
+    if tr and tr["served"]:
+        lines.append(f"traffic served: {tr['served']} CAVs in {tr['span_s']:.1f} s of sim time"
+                     f" = {_num(tr['served_rate_veh_h'], '.0f')} veh/h "
+                     f"({_num(tr['served_rate_veh_h_lane'], '.0f')} per lane); live CAVs peak "
+                     f"{tr['live_peak']}, mean {_num(tr['live_mean'], '.1f')}")
     dropped = s["dropped_messages"]
     lines.append(f"dropped messages: {sum(dropped.values()) if dropped else 0}"
                  + (f" {dropped}" if dropped else ""))
