@@ -5,8 +5,8 @@ Measures, for the deterministic run of the default scenario (seed 1, 700 veh/h p
 - wall time from launch to the closed log, and the fork server's start (import + build);
 - CPU time of every node (agents, coordinator, recorder; each reports ``process_time`` at exit)
   and of the launcher itself;
-- agent start-up: from ``Process.start()`` to its liveliness token (ready to solve: the MPC
-  was built in the fork server before the fork);
+- agent processes: the most alive at once and their mean over the wall time (each is started
+  shortly before its CAV is admitted, ``launch/supervisor.py``);
 - relay latency: the delay between a plan arriving at the launcher's own subscriber and the
   coordinator's relayed copy of it arriving there (both over the same router), p50/p99;
 - per-step solve time reported by the agents (wall time, so it includes waiting for a core
@@ -68,7 +68,7 @@ def main() -> None:
     stats = summary["_stats"]
     cpu_nodes = sum(r["cpu_s"] for r in reports)
     agents = [r for r in reports if r["name"].startswith("v")]
-    ready = np.array(stats["agent_ready_s"]) * 1e3
+    agents_alive = summary["run"]["agent_processes"]
     relay = np.array(stats["relay_latency_s"]) * 1e3
     print(f"run: {args.vehicles} CAVs, seed {args.seed}, {args.routers} router(s) "
           f"(mesh ready in {stats['mesh_ready_s']:.2f} s), exit code {code}, "
@@ -77,8 +77,8 @@ def main() -> None:
           f"{stats['forkserver_s']:.2f} s; its preload overlaps the recorder's start)")
     print(f"CPU time: nodes {cpu_nodes:8.2f} s (agents {sum(r['cpu_s'] for r in agents):.2f} s, "
           f"{len(agents)} reports), launcher {cpu_launcher:.2f} s")
-    print(f"agent start-up to ready: p50 {np.percentile(ready, 50):7.1f} ms, "
-          f"max {ready.max():7.1f} ms")
+    print(f"agent processes alive: peak {agents_alive['live_peak']}, "
+          f"mean {agents_alive['live_mean']:.1f}")
     if relay.size:
         print(f"relay latency: p50 {np.percentile(relay, 50):7.2f} ms, "
               f"p99 {np.percentile(relay, 99):7.2f} ms  ({relay.size} relayed plans)")

@@ -1,0 +1,259 @@
+"""How a run scales: wall time, CPU time, total PSS and log size from 20 CAVs to an hour.
+
+For each case (by default N = 20, 100, 500 CAVs at 700 veh/h per lane, and ``--duration 3600``
+at 700 veh/h per lane, about 2,800 CAVs) it runs ``signalfree run`` deterministically in a
+fresh child process (which is then the launcher, with its own fork server) and measures:
+
+- wall time, launch to closed log;
+- CPU time of every process of the run: each node (agents, coordinator, recorder) reports its
+  own ``process_time`` at exit; the launcher's is its process's; the fork server's is read
+  from ``/proc`` once the run is over (it lives on until the launcher exits; its preload,
+  cvxpy and the MPCs, is included); and the CPU per CAV-step (CPU / (CAVs x steps per CAV));
+- the total PSS of all the run's processes (the launcher and every descendant), from
+  ``/proc/<pid>/smaps_rollup``, sampled every second of wall time: peak and final. PSS splits
+  shared pages between the processes that share them; RSS summed over forked processes would
+  count the fork server's pages once per agent, about ten times too much;
+- the log's size.
+
+Each PSS sample is mapped to the sim time of the arrivals then being served (the least sim
+time of the live CAVs, ``AgentSupervisor.frontier_s``), for the flat-memory check of a long
+case: the mean over arrival minutes 50-60 within 10 % of the mean over minutes 10-20, and the
+peak under 1 GB (printed for every case that lasts over an hour of arrivals, or with
+``--windows``).
+
+Run: ``python benchmarks/scaling.py [--cases 20,100,500,3600s] [--rate 700] [--json OUT]``
+(a case ``Ns`` is a ``--duration`` of N sim seconds). The one-hour case takes minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PSS_SAMPLE_S = 1.0  # [s wall]
+TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/children") as fh:
+                out.extend(int(c) for c in fh.read().split())
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        pass
+    return out
+
+
+def run_processes(root: int) -> list[int]:
+    """``root`` and all its descendants now."""
+    seen, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        seen.append(pid)
+        todo.extend(_children(pid))
+    return seen
+
+
+def pss_kb(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as fh:
+            for line in fh:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1])
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        pass
+    return 0
+
+
+def cpu_s(pid: int) -> float:
+    """utime + stime of ``pid`` [s] (0 if gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / TICKS
+    except (FileNotFoundError, ProcessLookupError):
+        return 0.0
+
+
+@dataclass
+class Sampler:
+    """Total PSS of the run's processes every second, with the sim time being served."""
+
+    root: int = field(default_factory=os.getpid)
+    samples: list[tuple[float, float | None, int, int]] = field(default_factory=list)
+    supervisor: object = None  # set by the run's observer
+    stop: threading.Event = field(default_factory=threading.Event)
+
+    def observe(self, supervisor) -> None:
+        self.supervisor = supervisor
+
+    def run(self) -> None:
+        t0 = time.monotonic()
+        while not self.stop.is_set():
+            pids = run_processes(self.root)
+            total = sum(pss_kb(p) for p in pids)
+            sup = self.supervisor
+            sim_t = sup.frontier_s() if sup is not None else None
+            live = sup.live if sup is not None else 0
+            self.samples.append((time.monotonic() - t0, sim_t, total, live))
+            self.stop.wait(PSS_SAMPLE_S)
+
+
+def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate: float,
+             seed: int, keep: Path | None) -> dict:
+    from signalfree.launch.configuration import load
+    from signalfree.launch.run import CPU_REPORT_ENV, RunConfig
+    from signalfree.launch.run import main as run_main
+
+    config = load(vehicles=vehicles, duration=duration_s, rate=rate, seed=seed)
+    sc, params = config.scenario, config.params
+    n = len(sc.vehicles)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = (keep or Path(tmp)) / f"scaling-{label}.mcap"
+        reports = Path(tmp) / "cpu"
+        reports.mkdir()
+        os.environ[CPU_REPORT_ENV] = str(reports)
+        sampler = Sampler()
+        thread = threading.Thread(target=sampler.run, daemon=True)
+        forkserver_before = set(run_processes(os.getpid()))
+        cpu0 = time.process_time()
+        t0 = time.perf_counter()
+        thread.start()
+        summary, code = run_main(RunConfig(sc, params, out, f"scale{label}"[:30],
+                                           progress=False, overwrite=True,
+                                           timeout_s=3 * 3600.0, observer=sampler.observe))
+        wall = time.perf_counter() - t0
+        sampler.stop.set()
+        thread.join()
+        cpu_launcher = time.process_time() - cpu0
+        # the fork server (a child of this process that outlives the run)
+        others = [p for p in run_processes(os.getpid())[1:] if p not in forkserver_before]
+        cpu_forkserver = sum(cpu_s(p) for p in others)
+        node_reports = [json.loads(p.read_text()) for p in reports.glob("*.json")]
+        log_bytes = out.stat().st_size
+        del os.environ[CPU_REPORT_ENV]
+    cpu_nodes = sum(r["cpu_s"] for r in node_reports)
+    cpu_total = cpu_nodes + cpu_launcher + cpu_forkserver
+    steps = n * (params.road.exit_step + 1)
+    pss = [s[2] for s in sampler.samples] or [0]
+    agents = summary["run"].get("agent_processes") or {}
+    return {
+        "case": label, "cavs": n, "exit_code": code, "completed": summary["completed"],
+        "violations": len(summary["safety"].get("violations", [])),
+        "wall_s": wall, "cpu_s": cpu_total, "cpu_nodes_s": cpu_nodes,
+        "cpu_launcher_s": cpu_launcher, "cpu_forkserver_s": cpu_forkserver,
+        "cpu_ms_per_cav_step": 1e3 * cpu_total / steps, "cav_steps": steps,
+        "pss_peak_mb": max(pss) / 1024, "pss_final_mb": pss[-1] / 1024,
+        "log_mb": log_bytes / 1e6, "live_agents_peak": agents.get("live_peak"),
+        "live_agents_mean": agents.get("live_mean"), "traffic": summary.get("traffic"),
+        "samples": sampler.samples,
+    }
+
+
+def window_mean_mb(samples, lo_s: float, hi_s: float) -> float | None:
+    values = [s[2] for s in samples if s[1] is not None and lo_s <= s[1] < hi_s]
+    return sum(values) / len(values) / 1024 if values else None
+
+
+def flat_memory(result: dict) -> dict:
+    """The flat-memory check on arrival minutes 10-20 and 50-60 (scaled to the run's length
+    when shorter than an hour: the second and the last sixth of it)."""
+    span = max((s[1] for s in result["samples"] if s[1] is not None), default=0.0)
+    sixth = max(span, 1.0) / 6.0 if span < 3600 else 600.0
+    early = window_mean_mb(result["samples"], sixth, 2 * sixth)
+    late = window_mean_mb(result["samples"], 5 * sixth, 6 * sixth)
+    ratio = late / early if early and late else None
+    return {"early_window_s": [sixth, 2 * sixth], "late_window_s": [5 * sixth, 6 * sixth],
+            "early_mean_mb": early, "late_mean_mb": late, "late_over_early": ratio,
+            "flat": ratio is not None and abs(ratio - 1.0) <= 0.10,
+            "peak_under_1gb": result["pss_peak_mb"] < 1024}
+
+
+def print_table(results: list[dict]) -> None:
+    head = (f"{'case':>8} {'CAVs':>5} {'wall s':>8} {'CPU s':>8} {'CPU/step ms':>11} "
+            f"{'PSS peak MB':>11} {'PSS end MB':>10} {'log MB':>7} {'agents pk/mean':>14} "
+            f"{'code':>4} {'viol':>4}")
+    print(head)
+    print("-" * len(head))
+    for r in results:
+        agents = (f"{r['live_agents_peak']}/{r['live_agents_mean']:.1f}"
+                  if r["live_agents_peak"] is not None else "-")
+        print(f"{r['case']:>8} {r['cavs']:>5} {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} "
+              f"{r['cpu_ms_per_cav_step']:>11.2f} {r['pss_peak_mb']:>11.0f} "
+              f"{r['pss_final_mb']:>10.0f} {r['log_mb']:>7.1f} {agents:>14} "
+              f"{r['exit_code']:>4} {r['violations']:>4}")
+
+
+def _run_in_child(case: str, args: argparse.Namespace) -> dict:
+    """One case in a fresh interpreter: its own fork server, nothing left from another case."""
+    import subprocess
+    import sys
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "result.json"
+        argv = [sys.executable, __file__, "--one", case, "--rate", str(args.rate),
+                "--seed", str(args.seed), "--json", str(out)]
+        if args.keep_logs:
+            argv += ["--keep-logs", str(args.keep_logs)]
+        subprocess.run(argv, check=True)
+        return json.loads(out.read_text())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", default="20,100,500,3600s",
+                    help="comma-separated: N (CAVs) or Ns (a --duration of N sim seconds)")
+    ap.add_argument("--rate", type=float, default=700.0, help="veh/h per lane")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--windows", action="store_true",
+                    help="the flat-memory check for every case, not only the long ones")
+    ap.add_argument("--json", type=Path, help="also write every result (and PSS samples)")
+    ap.add_argument("--keep-logs", type=Path, help="keep the logs in this folder")
+    ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one case, JSON to --json
+    args = ap.parse_args()
+    if args.one:
+        case = args.one
+        duration = float(case[:-1]) if case.endswith("s") else None
+        vehicles = None if duration is not None else int(case)
+        result = run_case(case, vehicles=vehicles, duration_s=duration, rate=args.rate,
+                          seed=args.seed, keep=args.keep_logs)
+        args.json.write_text(json.dumps(result))
+        return
+    results = []
+    for case in args.cases.split(","):
+        case = case.strip()
+        duration = float(case[:-1]) if case.endswith("s") else None
+        result = _run_in_child(case, args)
+        if duration is not None and (duration >= 3600 or args.windows) or args.windows:
+            result["flat_memory"] = flat_memory(result)
+        results.append(result)
+        print_table([result])
+    print()
+    print_table(results)
+    for r in results:
+        if "flat_memory" in r:
+            f = r["flat_memory"]
+            print(f"{r['case']}: PSS mean over arrivals {f['early_window_s'][0]:.0f}-"
+                  f"{f['early_window_s'][1]:.0f} s = {f['early_mean_mb'] or 0:.0f} MB, "
+                  f"{f['late_window_s'][0]:.0f}-{f['late_window_s'][1]:.0f} s = "
+                  f"{f['late_mean_mb'] or 0:.0f} MB (ratio {f['late_over_early'] or 0:.3f}: "
+                  f"{'flat' if f['flat'] else 'NOT flat'}); peak {r['pss_peak_mb']:.0f} MB "
+                  f"({'under' if f['peak_under_1gb'] else 'OVER'} 1 GB)")
+        if r.get("traffic"):
+            t = r["traffic"]
+            print(f"{r['case']}: served {t['served']} CAVs at "
+                  f"{t['served_rate_veh_h'] or 0:.0f} veh/h; live CAVs peak {t['live_peak']}, "
+                  f"mean {t['live_mean'] or 0:.1f}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
