@@ -482,28 +482,27 @@ def _agent_endpoints(mesh, scenario) -> dict[str, str]:
 def _supervise_agents(supervisor, watch: _Watch, progress, timeout_s: float,
                       observer=None) -> list[str]:
     """Start and reap the agents (``launch/supervisor.py``) until every CAV is done or
-    ``timeout_s`` [s wall] has passed; return the vids still running then. Woken by every
-    plan and liveliness change, with the supervisor's own poll interval as a safety net."""
+    ``timeout_s`` [s wall] has passed; return the vids still running then. Woken when a start
+    may be due or a CAV has left, with the supervisor's own poll interval as a safety net."""
     deadline = time.monotonic() + timeout_s
-    seen = -1
+    seen = 0
     while True:
         supervisor.start_due()
         supervisor.reap()
         if observer is not None:
             observer(supervisor)
+        if progress is not None:
+            with watch.cond:
+                plans = watch.plans
+            if plans != seen:
+                progress.update(plans - seen)
+                progress.set_postfix_str(_progress_note(supervisor), refresh=False)
+                seen = plans
         if supervisor.finished:
             return []
         if time.monotonic() >= deadline:
             return sorted(supervisor.running())
-        with watch.cond:
-            if watch.plans == seen:
-                watch.cond.wait(min(supervisor.wake_in_s(),
-                                    max(0.0, deadline - time.monotonic())))
-            plans = watch.plans
-        if progress is not None and plans != seen:
-            progress.update(plans - max(seen, 0))
-            progress.set_postfix_str(_progress_note(supervisor), refresh=False)
-        seen = plans
+        supervisor.wait(min(supervisor.wake_in_s(), max(0.0, deadline - time.monotonic())))
 
 
 def _start_lead_s(config: RunConfig) -> float:

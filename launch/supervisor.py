@@ -27,7 +27,7 @@ Use::
     watch.on_stamp = sup.observe          # every plan's PlanStamp, from the bus thread
     while not sup.finished:
         sup.start_due(); sup.reap()
-        wait(timeout=sup.wake_in_s())      # a plan, a liveliness change, or that timeout
+        sup.wait(sup.wake_in_s())          # a start due, a CAV left, or that timeout
     sup.stats()                            # live agents: peak, mean over wall time
 """
 
@@ -87,6 +87,7 @@ class AgentSupervisor:
         self._clock = clock
         self._mono = monotonic
         self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)  # a start may be due, or a CAV left
         self._procs: dict[str, AgentProcess] = {}  # started, not reaped
         self._sim_t: dict[str, float] = {}  # live CAVs (no exit plan seen): latest sim time
         self._left: set[str] = set()  # exit plan seen, process not reaped yet
@@ -112,8 +113,18 @@ class AgentSupervisor:
                 self.served += 1
                 self.last_exit_t_s = stamp.t if self.last_exit_t_s is None \
                     else max(self.last_exit_t_s, stamp.t)
+                self._changed.notify_all()
             else:
                 self._sim_t[stamp.vid] = stamp.t
+                # wake the loop only when this may start the next CAV (not on every plan)
+                if self._pending and self.realtime is None and self._due(self._pending[0][1]):
+                    self._changed.notify_all()
+
+    def wait(self, timeout_s: float) -> None:
+        """Block until a start may be due or a CAV has left, or ``timeout_s`` [s wall]."""
+        with self._changed:
+            if not self._left and not (self._pending and self._due(self._pending[0][1])):
+                self._changed.wait(timeout_s)
 
     # -- from the launcher's loop ---------------------------------------------------------
     def _due(self, t_admit: float) -> bool:
