@@ -58,6 +58,22 @@ def test_publish_delivers_to_matching_subscribers_in_order() -> None:
                        ("all", KEYS.event(), b"b")]
 
 
+def test_literal_and_wildcard_subscriptions_are_called_in_subscription_order() -> None:
+    with InMemoryBus() as bus:
+        got: list[str] = []
+        bus.subscribe(KEYS.relay("v1"), lambda k, p: got.append("v1 first"))
+        bus.subscribe(KEYS.everything(), lambda k, p: got.append("all"))
+        second = bus.subscribe(KEYS.relay("v1"), lambda k, p: got.append("v1 second"))
+        bus.subscribe(KEYS.relay("v2"), lambda k, p: got.append("v2"))
+        bus.publish(KEYS.relay("v1"), b"x")
+        assert got == ["v1 first", "all", "v1 second"]
+        second.undeclare()
+        got.clear()
+        bus.publish(KEYS.relay("v1"), b"y")
+        bus.publish(KEYS.relay("v3"), b"z")
+        assert got == ["v1 first", "all", "all"]
+
+
 def test_undeclared_subscriber_gets_nothing() -> None:
     with InMemoryBus() as bus:
         got: list[bytes] = []

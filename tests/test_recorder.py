@@ -305,3 +305,30 @@ def test_process_without_a_router_fails_with_config_error(tmp_path: Path) -> Non
     rc, _, stderr = finish(proc, TIMEOUT_S)
     assert rc == 2 and stderr.startswith("ConfigError:")
     assert not (tmp_path / "run.mcap").exists()  # the bus opens before the log
+
+
+def test_relayed_copies_are_stamped_without_a_full_decode(tmp_path: Path, monkeypatch) -> None:
+    """A relay's kind and t come from those two fields alone; an exit plan relayed does not
+    end its CAV (only its own plan key does); junk on a relay key is still undecodable."""
+    import signalfree.launch.recorder as recorder_module
+
+    full = []
+    real = recorder_module.decode_message
+    monkeypatch.setattr(recorder_module, "decode_message",
+                        lambda data: full.append(data) or real(data))
+    out = plan("v1", 80, 15.0, status="exit").encode()
+    gone = EventMessage(event=EventName.VANISHED, vid="v3", t=4.0, source=COORDINATOR).encode()
+
+    def publish(bus: InMemoryBus) -> None:
+        bus.publish(KEYS.relay("v2"), out)
+        bus.publish(KEYS.relay("v4"), gone)
+        bus.publish(KEYS.relay("v2"), b"junk")
+
+    rec, path = run_recorder(tmp_path, publish)
+    assert full == [b"junk"]  # the two well-formed relays were never fully decoded
+    assert rec.counts == {"plan": 1, "event": 1, UNDECODABLE: 1}
+    assert rec.exits == 0 and rec.vanished == frozenset()
+    with LogReader(path) as log:
+        got = sorted((m.log_time_ns, m.topic, m.payload) for m in log.messages())
+    assert got == [(ns(4.0), KEYS.relay("v4"), gone), (ns(15.0), KEYS.relay("v2"), b"junk"),
+                   (ns(15.0), KEYS.relay("v2"), out)]
