@@ -196,11 +196,16 @@ def load(*, formulation: str = "corrected", params_file: str | Path | None = Non
             traffic_sources[f"scenario.{key}"] = f"cli {flag}"
         if duration is not None:  # the number of CAVs follows from the duration
             traffic_sources["scenario.n_vehicles"] = "cli --duration"
-        scenario = generate(values["n_vehicles"], values["rate_veh_h_lane"], seed=values["seed"],
-                            fleet=values["fleet"], road=params.road, body=params.body,
-                            entry_rule=values["entry_rule"],
-                            entry_margin_s=values["entry_margin_s"],
-                            duration_s=values.get("duration_s"))
+        try:
+            scenario = generate(values["n_vehicles"], values["rate_veh_h_lane"],
+                                seed=values["seed"], fleet=values["fleet"], road=params.road,
+                                body=params.body, entry_rule=values["entry_rule"],
+                                entry_margin_s=values["entry_margin_s"],
+                                duration_s=values.get("duration_s"))
+        except ConfigError as exc:
+            if duration is None:
+                raise
+            raise ConfigError(f"--duration {duration:g}: {exc}") from None
     return Configuration(params=params, scenario=scenario, sources={**sources, **traffic_sources})
 
 
