@@ -313,8 +313,8 @@ def test_relayed_copies_are_stamped_without_a_full_decode(tmp_path: Path, monkey
     import signalfree.launch.recorder as recorder_module
 
     full = []
-    real = recorder_module.decode_message
-    monkeypatch.setattr(recorder_module, "decode_message",
+    real = recorder_module.decode_payload
+    monkeypatch.setattr(recorder_module, "decode_payload",
                         lambda data: full.append(data) or real(data))
     out = plan("v1", 80, 15.0, status="exit").encode()
     gone = EventMessage(event=EventName.VANISHED, vid="v3", t=4.0, source=COORDINATOR).encode()
