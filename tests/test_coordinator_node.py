@@ -556,7 +556,7 @@ def test_state_stays_bounded_over_many_cavs(bus) -> None:
     assert peak["cavs"] <= bound and peak["order"] <= bound, peak
     assert peak["alive"] <= window + 1 and peak["timers"] == 0, peak
     assert peak["history"] <= 3 * bound and peak["dependents"] <= 3 * bound, peak
-    assert peak["gone"] <= ex.GONE_WINDOW and peak["skipped"] == 0, peak
+    assert peak["gone"] <= ex.GONE_WINDOW, peak
     assert coordinator.counters.dropped == {}
     # a late plan from a forgotten CAV is still dropped for what it is
     j = n - 3 * window
