@@ -293,6 +293,26 @@ class Tolerances:
 
 
 @dataclass(frozen=True)
+class SafetySettings:
+    """The safe-state rule of a CAV on stale predecessor plans (``vehicle_agent/safe_state.py``).
+
+    A predecessor plan is *stale* at the follower's sim time t when the predecessor's next plan
+    (due when it reaches its next grid position, at the plan's own predicted time) is overdue
+    by more than ``max_overdue_s``; bounds from a stale plan assume the worst the predecessor
+    could have done since: brake at a_min from its last known state, then crawl at v_min.
+    """
+
+    max_overdue_s: float = 0.5  # [s, sim] [chosen] age beyond a plan's due update
+    stale_rule: str = "envelope"  # "envelope": the braking envelope; "off": trust the plan
+
+    def __post_init__(self) -> None:
+        _positive("safety", max_overdue_s=self.max_overdue_s)
+        if self.stale_rule not in ("envelope", "off"):
+            raise ConfigError(f"safety.stale_rule must be 'envelope' or 'off', got "
+                              f"{self.stale_rule!r}")
+
+
+@dataclass(frozen=True)
 class Params:
     """Every model parameter, weight and solver setting of a run."""
 
@@ -304,6 +324,7 @@ class Params:
     weights: Weights = field(default_factory=Weights)
     solver: SolverSettings = field(default_factory=SolverSettings)
     tolerances: Tolerances = field(default_factory=Tolerances)
+    safety: SafetySettings = field(default_factory=SafetySettings)
 
     def __post_init__(self) -> None:
         if self.road.v_min_mps > self.road.v_exit_mps:

@@ -58,6 +58,8 @@ class EventName(StrEnum):
     DROPPED = "dropped"  # coordinator or agent: a message was dropped (detail.reason)
     ENTRY_DELAYED = "entry_delayed"  # agent: its entry was held behind its lane leader
     ENTRY_UNCHECKED = "entry_unchecked"  # agent, real time: entered before the rule could check
+    SAFE_STATE = "safe_state"  # agent: a predecessor's plan went stale; bounds on its envelope
+    RECOVERED = "recovered"  # agent: every predecessor plan it depends on is fresh again
 
 
 class DropReason(StrEnum):

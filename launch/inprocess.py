@@ -16,15 +16,17 @@ Use::
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Mapping
 
 from signalfree.common.bus import InMemoryBus
+from signalfree.common.channel import ChannelParams
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import PlanMessage, decode_message
 from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
 from signalfree.coordinator.node import Coordinator
 from signalfree.coordinator.ordering import DEFAULT_ORDER, OrderPolicy
-from signalfree.vehicle_agent.agent import AgentCore, AgentSpec
+from signalfree.vehicle_agent.agent import AgentCore, AgentSpec, channel_for
 from signalfree.vehicle_agent.mpc import LocalMpc
 
 
@@ -34,6 +36,8 @@ class InProcessResult:
     coordinator: dict = field(default_factory=dict)
     agent_dropped: dict = field(default_factory=dict)
     ordering: dict = field(default_factory=dict)  # Coordinator.ordering_stats()
+    killed: dict = field(default_factory=dict)  # vid -> k of its last plan
+    safe_state_steps: dict = field(default_factory=dict)  # vid -> steps on a stale bound
 
 
 def agent_specs(scenario: Scenario) -> list[AgentSpec]:
@@ -42,10 +46,16 @@ def agent_specs(scenario: Scenario) -> list[AgentSpec]:
 
 def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
                   record_path: str | None = None, metadata: dict | None = None,
-                  progress=None, order: str | OrderPolicy = DEFAULT_ORDER) -> InProcessResult:
+                  progress=None, order: str | OrderPolicy = DEFAULT_ORDER,
+                  network: ChannelParams | None = None,
+                  kills: Mapping[str, int] | None = None) -> InProcessResult:
     """Run ``scenario`` to the end. ``order``: the crossing-order policy, a name of
-    ``ORDER_POLICIES`` or an ``OrderPolicy``."""
+    ``ORDER_POLICIES`` or an ``OrderPolicy``. ``network``: the channel on every CAV's relayed
+    plans (sim time; None: perfect). ``kills``: vid -> k; that agent stops (publishes nothing
+    more, its liveliness token goes) right after its plan of step k, as a crashed process
+    would."""
     keys = RunKeys(run_id)
+    kills = dict(kills or {})
     result = InProcessResult()
     mpcs: dict[str, LocalMpc] = {}
     with InMemoryBus() as bus:
@@ -73,7 +83,8 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             # One MPC per vehicle, as in the distributed run (its warm state is its own).
             mpc = LocalMpc(spec.vtype, params)
             mpcs[spec.vid] = mpc
-            agents.append(AgentCore(bus, keys, spec, params, mpc=mpc, pid=0))
+            agents.append(AgentCore(channel_for(bus, keys, spec.vid, network), keys, spec, params,
+                                    mpc=mpc, pid=0))
         for agent in agents:
             agent.start()
         pending = list(agents)
@@ -81,17 +92,22 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             moved = False
             for agent in pending:
                 while agent.ready():
-                    agent.advance()
+                    plan = agent.advance()
                     moved = True
                     if progress is not None:
                         progress()
-            pending = [a for a in pending if not a.done]
+                    if kills.get(agent.spec.vid) == plan.k and not agent.done:
+                        agent.stop()  # killed: no clean-up, no more plans
+                        result.killed[agent.spec.vid] = plan.k
+                        break
+            pending = [a for a in pending if not a.done and a.spec.vid not in result.killed]
             if pending and not moved:
                 waiting = {a.spec.vid: sorted(a.tracks) for a in pending}
                 raise RuntimeError(f"in-process run stalled; waiting: {waiting}")
         for agent in agents:
             agent.stop()
             result.agent_dropped[agent.spec.vid] = dict(agent.stats.dropped)
+            result.safe_state_steps[agent.spec.vid] = agent.safe_state_steps
         result.coordinator = coordinator.counters.to_dict()
         result.ordering = coordinator.ordering_stats()
         coordinator.close()

@@ -32,12 +32,15 @@ Use (in-process)::
 from __future__ import annotations
 
 import logging
+import math
 import os
+import sys
 import threading
 from collections import Counter
 from dataclasses import dataclass, field
 
 from signalfree.common.bus import Bus
+from signalfree.common.channel import ChannelBus, ChannelParams, subscribe_timed
 from signalfree.common.errors import ConfigError, MessageError
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import (
@@ -105,6 +108,8 @@ class AgentCore:
         self._early: list = []  # relayed messages that arrived before the assignment
         self.entered = False  # the entry hold has been decided
         self.hold_s_applied = 0.0
+        self.stale: tuple[str, ...] = ()  # predecessors on their braking envelope (safe_state)
+        self.safe_state_steps = 0  # steps planned with at least one stale predecessor
 
     # -- bus --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -116,7 +121,8 @@ class AgentCore:
         """Subscribe to its assign and relay keys, then declare its liveliness token (its
         readiness: whoever sees the token knows the subscriptions are in place)."""
         self._handles.append(self.bus.subscribe(self.keys.assign(self.spec.vid), self._on_assign))
-        self._handles.append(self.bus.subscribe(self.keys.relay(self.spec.vid), self._on_relay))
+        self._handles.append(subscribe_timed(self.bus, self.keys.relay(self.spec.vid),
+                                             self._on_relay))
         self._token = self.bus.liveliness_token(self.keys.alive(self.spec.vid))
 
     def announce(self) -> None:
@@ -175,25 +181,40 @@ class AgentCore:
                     self._accept(relayed)
             self.changed.notify_all()
 
-    def _on_relay(self, key: str, payload: bytes) -> None:
+    def _on_relay(self, key: str, payload: bytes, delay_s: float | None = 0.0) -> None:
+        """A relayed message; ``delay_s`` is its fate on the channel (``common/channel.py``):
+        it reaches this CAV ``delay_s`` after the sender's sim time, None: lost."""
         try:
             msg = decode_message(payload)
         except MessageError as exc:
             return self._drop(DropReason.UNDECODABLE, str(exc))
         with self.changed:
             if self.assign is None and isinstance(msg, (PlanMessage, EventMessage)):
-                self._early.append(msg)
+                self._early.append((msg, delay_s))
                 return
-            self._accept(msg)
+            self._accept((msg, delay_s))
             self.changed.notify_all()
 
-    def _accept(self, msg) -> None:
+    def _arrival_s(self, msg: PlanMessage, delay_s: float | None) -> float | None:
+        """When ``msg`` is known here [s sim]: None on a perfect link; in real time, on
+        receipt (-inf); in sim time, t + delay (inf: lost)."""
+        if delay_s == 0.0:
+            return None
+        if self.realtime:
+            return -math.inf
+        return math.inf if delay_s is None else msg.t + delay_s
+
+    def _accept(self, item) -> None:
         """Take one relayed message into the predecessor tracks (caller holds the lock)."""
+        msg, delay_s = item
         if isinstance(msg, PlanMessage):
             track = self.tracks.get(msg.vid)
             if track is None:
                 return self._drop(DropReason.UNEXPECTED_SENDER, f"plan from {msg.vid}")
-            if not track.add(msg):
+            arrival = self._arrival_s(msg, delay_s)
+            if not track.add(msg, arrival):
+                if self.realtime and arrival is None and track.add(msg, -math.inf):
+                    return None  # the plans between were lost on the way
                 return self._drop(DropReason.OUT_OF_ORDER, f"{msg.vid} k={msg.k}")
         elif isinstance(msg, EventMessage) and msg.event == EventName.VANISHED:
             track = self.tracks.get(msg.vid)
@@ -214,7 +235,10 @@ class AgentCore:
         if self.entered:
             return True
         a = self.assign
-        t_entry = entry_hold(self._track(a.leader), self.spec.admit_s, self.spec.v0_mps, self.p,
+        leader = self._track(a.leader)
+        if leader is not None:  # the plans that have reached it (itself on a perfect link)
+            leader = leader.known_at(_LAST_FINITE_S)
+        t_entry = entry_hold(leader, self.spec.admit_s, self.spec.v0_mps, self.p,
                              margin_s=self.spec.entry_margin_s)
         if t_entry is None:
             if not self.realtime:
@@ -282,6 +306,7 @@ class AgentCore:
             h, q, o = self.predecessors_at(state.t_s)
             prov = build_bounds(state, self.p, leader=self._track(h), lateral=self._track(q),
                                 opposite=self._track(o), latest=self.realtime)
+        self._note_safe_state(prov.stale, state.t_s)
         step = self.ctl.step(prov.bounds)
         r = step.result
         msg = PlanMessage(**common, pred_t=tuple(map(float, r.pred_t_s)),
@@ -290,6 +315,24 @@ class AgentCore:
                           slack_s=r.slack_s)
         self.bus.publish(self.keys.plan(self.spec.vid), msg.encode())
         return msg
+
+
+    def _note_safe_state(self, stale: tuple[str, ...], t_s: float) -> None:
+        """Log and publish the changes of the safe state (``safe_state``): entered, recovered."""
+        if stale:
+            self.safe_state_steps += 1
+        if stale == self.stale:
+            return
+        was, self.stale = self.stale, stale
+        event = EventName.SAFE_STATE if stale else EventName.RECOVERED
+        log.warning("%s: %s at t=%.3f s (stale predecessors: %s)", self.spec.vid, event, t_s,
+                    ", ".join(stale) or "none")
+        self.bus.publish(self.keys.event(), EventMessage(
+            event, self.spec.vid, t_s, self.spec.vid,
+            {"stale": list(stale), "was": list(was)}).encode())
+
+
+_LAST_FINITE_S = sys.float_info.max  # "known by now": every plan that was not lost
 
 
 # -- the process --------------------------------------------------------------------------
@@ -309,6 +352,8 @@ class AgentConfig:
     # to the bus, as a crash would; None: never. Whether that last plan leaves the process
     # before the kill is up to Zenoh's transmit queue.
     crash_at_k: int | None = None
+    # the channel on the plans relayed to it (ChannelParams.to_dict()); None: a perfect one
+    network: dict | None = None
 
     def __post_init__(self) -> None:
         k = self.crash_at_k
@@ -329,8 +374,9 @@ def main(config: AgentConfig) -> int:
     keys = RunKeys(config.run_id)
     mpc = take_mpc(spec.vtype, params)
     with ZenohBus.open(client_config(config.endpoint,
-                                     allow_remote=config.allow_remote)) as bus:
+                                     allow_remote=config.allow_remote)) as zbus:
         realtime = config.realtime is not None
+        bus = channel_for(zbus, keys, spec.vid, config.network, realtime=config.realtime)
         core = AgentCore(bus, keys, spec, params, realtime=realtime, mpc=mpc)
 
         def wall_of(t_sim: float) -> float:
@@ -364,7 +410,35 @@ def main(config: AgentConfig) -> int:
                     _crash(spec.vid, plan.k)
         finally:
             core.stop()
+            bus.close()
     return 0
+
+
+def channel_for(bus: Bus, keys: RunKeys, vid: str, network: dict | ChannelParams | None, *,
+                realtime: float | None = None) -> Bus:
+    """The bus CAV ``vid`` receives through: ``bus`` itself on a perfect channel, else a
+    :class:`~signalfree.common.channel.ChannelBus` on its relayed plans (sim time when
+    ``realtime`` is None, else wall time at that speed-up). Close it (a no-op on ``bus``)."""
+    params = (network if isinstance(network, ChannelParams)
+              else ChannelParams.from_dict(network or {}))
+    if params.perfect:
+        return _Unclosed(bus)
+    relay = keys.relay(vid)
+    return ChannelBus(bus, params, receiver=vid, mode="sim" if realtime is None else "wall",
+                      applies=lambda key: key == relay, speedup=realtime or 1.0)
+
+
+class _Unclosed:
+    """``bus`` whose close() leaves it open (its owner closes it)."""
+
+    def __init__(self, bus: Bus) -> None:
+        self._bus = bus
+
+    def __getattr__(self, name: str):
+        return getattr(self._bus, name)
+
+    def close(self) -> None:
+        return None
 
 
 def _crash(vid: str, k: int) -> None:

@@ -33,16 +33,19 @@ Use::
 from __future__ import annotations
 
 import bisect
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from signalfree.common.fits import VelocityFit
-from signalfree.common.messages import STATUS_EXIT, PlanMessage
+from signalfree.common.messages import STATUS_EXIT, STATUS_SLACK, PlanMessage
 from signalfree.common.params import Params
 from signalfree.common.plant import VehicleState
 from signalfree.common.scenario import DEFAULT_ENTRY_MARGIN_S, entry_gap_s
 from signalfree.vehicle_agent.mpc import TimeBounds
+from signalfree.vehicle_agent.safe_state import apply_envelope, is_stale
 
 
 class PredecessorTrack:
@@ -51,18 +54,68 @@ class PredecessorTrack:
         self.p = params
         self.hold_s = hold_s
         self.mass = params.body.mass_kg
-        self.plans: list[PlanMessage] = []  # index = k (plans arrive in k order)
+        # index = k: every plan the predecessor published that reached this CAV in any form
+        # (plans arrive in k order); a lost one is kept for the sender's clock only
+        self.plans: list[PlanMessage] = []
         self._times: list[float] = []  # applied time at each k
+        self._arrival: list[float] = []  # sim time it reached this CAV [s]; inf: lost
+        self._perfect = True  # every plan known at its own time: bounds from the plans as is
         self.vanished_at_s: float | None = None
 
     # -- information set --------------------------------------------------------------------
-    def add(self, plan: PlanMessage) -> bool:
-        """Add the next plan; returns False (and ignores it) if it is not the next k."""
-        if plan.vid != self.vid or plan.k != len(self.plans):
+    def add(self, plan: PlanMessage, arrival_s: float | None = None) -> bool:
+        """Add the next plan; returns False (and ignores it) if it is not the next k.
+
+        ``arrival_s``: the sim time it reaches this CAV (``math.inf``: lost; None: at its own
+        time, a perfect channel). A plan beyond the next k (the ones between were lost on a
+        wall-clock channel) is accepted; the plans between count as lost.
+        """
+        if plan.vid != self.vid or plan.k < len(self.plans):
             return False
+        if plan.k > len(self.plans):
+            if arrival_s is None:  # a gap only a channel makes
+                return False
+            while len(self.plans) < plan.k:  # placeholders, never read as plans
+                self.plans.append(plan)
+                self._times.append(plan.t)
+                self._arrival.append(math.inf)
+        arrival = plan.t if arrival_s is None else float(arrival_s)
+        if arrival != plan.t:
+            self._perfect = False
         self.plans.append(plan)
         self._times.append(plan.t)
+        self._arrival.append(arrival)
         return True
+
+    def known_at(self, t_s: float) -> PredecessorTrack:
+        """The track as this CAV knows it at sim time ``t_s``: the plans that have reached it.
+
+        Itself on a perfect channel. Otherwise a copy with the plans known at ``t_s``; an
+        unknown plan before the last known one is filled conservatively for the rear-end
+        bound: the time of the next known plan (the predecessor had passed by then) and the
+        lower of the two neighbours' speeds.
+        """
+        if self._perfect:
+            return self
+        view = PredecessorTrack(self.vid, self.p, hold_s=self.hold_s)
+        view.vanished_at_s = self.vanished_at_s
+        known = [i for i, a in enumerate(self._arrival) if a <= t_s]
+        if not known:
+            return view
+        nxt = None
+        filled: list[PlanMessage] = [None] * (known[-1] + 1)  # type: ignore[list-item]
+        for i in range(known[-1], -1, -1):
+            if self._arrival[i] <= t_s:
+                nxt = filled[i] = self.plans[i]
+            else:  # a hole: the next known plan bounds it
+                prev_v = next((self.plans[j].v for j in range(i - 1, -1, -1)
+                               if self._arrival[j] <= t_s), nxt.v)
+                filled[i] = dataclasses.replace(nxt, k=i, v=min(prev_v, nxt.v), pred_t=(),
+                                                pred_E=(), status=STATUS_SLACK)
+        view.plans = filled
+        view._times = [p.t for p in filled]
+        view._arrival = [-math.inf] * len(filled)
+        return view
 
     def mark_vanished(self) -> None:
         if self.vanished_at_s is None:
@@ -143,20 +196,35 @@ class PredecessorTrack:
 class BoundsWithProvenance:
     bounds: TimeBounds
     used: tuple[tuple[str, int], ...]  # [vid, k̄] of each predecessor plan used
+    stale: tuple[str, ...] = ()  # predecessors whose braking envelope was assumed
 
 
 def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrack | None,
                  lateral: PredecessorTrack | None, opposite: PredecessorTrack | None,
                  latest: bool = False) -> BoundsWithProvenance:
-    """The MPC's time bounds at step k from the predecessors' plans current at t_i(k)."""
+    """The MPC's time bounds at step k from the predecessors' plans current at t_i(k).
+
+    Each track is taken as known at t_i(k) (:meth:`PredecessorTrack.known_at`); a stale one
+    (``safe_state``) contributes its braking envelope beyond its last known position.
+    """
     road = params.road
     N = road.horizon_steps
     positions = state.k + 1 + np.arange(N)
     rear_t = np.full(N, np.nan)
     rear_v = np.full(N, np.nan)
     used: list[tuple[str, int]] = []
+    stale: list[str] = []
+
+    def times(track: PredecessorTrack, at: np.ndarray):
+        view = track.known_at(state.t_s)
+        t, v, u = view.times_at(at, state.t_s, latest=latest)
+        if view.plans and is_stale(view, state.t_s, params):
+            t, v = apply_envelope(view, at, t, v, params)
+            stale.append(track.vid)
+        return t, v, u
+
     if leader is not None:
-        t, v, u = leader.times_at(positions, state.t_s, latest=latest)
+        t, v, u = times(leader, positions)
         in_road = positions <= road.exit_step  # past L+S the lanes no longer constrain
         rear_t = np.where(in_road, t, np.nan)
         rear_v = np.where(in_road, v, np.nan)
@@ -164,19 +232,18 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
             used.append(u)
     lat_exit = opp_entry = opp_exit = None
     if lateral is not None:
-        t, _, u = lateral.times_at(np.array([road.exit_step]), state.t_s, latest=latest)
+        t, _, u = times(lateral, np.array([road.exit_step]))
         lat_exit = float(t[0]) if np.isfinite(t[0]) else None
         if u:
             used.append(u)
     if opposite is not None:
-        t, _, u = opposite.times_at(np.array([road.entry_step, road.exit_step]), state.t_s,
-                                    latest=latest)
+        t, _, u = times(opposite, np.array([road.entry_step, road.exit_step]))
         opp_entry = float(t[0]) if np.isfinite(t[0]) else None
         opp_exit = float(t[1]) if np.isfinite(t[1]) else None
         if u:
             used.append(u)
     return BoundsWithProvenance(
-        TimeBounds(rear_t, rear_v, lat_exit, opp_entry, opp_exit), tuple(used))
+        TimeBounds(rear_t, rear_v, lat_exit, opp_entry, opp_exit), tuple(used), tuple(stale))
 
 
 _ENTRY_EPS_S = 1e-9  # [s] float slack of the Assumption 3 re-check (as scenario's _TIME_EPS_S)

@@ -1,0 +1,98 @@
+"""The safe-state rule: what a CAV assumes of a predecessor whose information is stale.
+
+A CAV's bounds come from its predecessors' plans (``neighbours.build_bounds``). A plan is a
+promise only while it is fresh: a predecessor publishes a new plan at every grid position, so
+the plan made at position k̄ is due to be replaced at the plan's own predicted time of k̄+1.
+Its *overdue time* at the follower's sim time t is t − t̂(k̄+1); past
+``safety.max_overdue_s`` (default 0.5 s) the plan is **stale** (lost messages, a late link, a
+dead process, a lost coordinator), and the bounds assume the worst the predecessor could have
+done since its last known state (position k̄, time t(k̄), speed v(k̄)): brake at a_min down to
+v_min, then crawl at v_min — its **braking envelope**, the latest it can be at every position
+ahead (:func:`braking_envelope`). Behind a stale leader this is a rear-end bound the follower
+can keep only by being able to stop behind the envelope; a stale lateral or opposite
+predecessor that has not been seen to leave the merging zone keeps occupying it (its exit
+time on the envelope is ~L/v_min away), so the follower plans to stop before the merging
+zone. That plan, which needs no new information to stay safe, is the CAV's fallback; it
+holds it until a fresh plan arrives (then the normal bounds return at the next step) or the
+predecessor is seen to exit or to vanish (``neighbours``: stopped where last seen, cleared
+after the vanished hold).
+
+Positions the predecessor has already passed keep their applied times, and a predecessor
+seen to exit is never stale. A perfect channel never makes a plan stale: a plan is current in
+deterministic mode until the next one is known (the first planned step is exact to < 1 ms).
+``safety.stale_rule = "off"`` trusts every plan (the paper's Assumption 1).
+
+Use::
+
+    over = overdue_s(track_view, t_s)                # None: nothing known yet / exited
+    if is_stale(track_view, t_s, params):
+        t, v = braking_envelope(t0_s, v0_mps, distance_m, params.road)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from signalfree.common.messages import STATUS_EXIT
+from signalfree.common.params import Params, RoadParams
+
+
+def braking_envelope(t0_s: float, v0_mps: float, distance_m: np.ndarray, road: RoadParams
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(time [s], speed [m/s]) at ``distance_m`` ahead of a car at (t0, v0) that brakes at
+    a_min to v_min and then crawls at v_min: the latest it can be there."""
+    x = np.maximum(np.asarray(distance_m, dtype=float), 0.0)
+    a = abs(road.a_min_mps2)
+    v_min = road.v_min_mps
+    v0 = max(float(v0_mps), v_min)
+    d_brake = (v0**2 - v_min**2) / (2.0 * a)
+    braking = x <= d_brake
+    v = np.where(braking, np.sqrt(np.maximum(v0**2 - 2.0 * a * np.minimum(x, d_brake), 0.0)),
+                 v_min)
+    v = np.maximum(v, v_min)
+    t = np.where(braking, t0_s + (v0 - v) / a,
+                 t0_s + (v0 - v_min) / a + (x - d_brake) / v_min)
+    return t, v
+
+
+def overdue_s(track, t_s: float) -> float | None:
+    """How long the predecessor's next plan is overdue at ``t_s`` (negative: not due yet).
+
+    None when nothing of it is known or it is known to have exited or vanished (its last plan
+    is then final, and the vanished rule of ``neighbours`` applies).
+    """
+    if not track.plans or track.exited or track.vanished_at_s is not None:
+        return None
+    plan = track.plans[-1]
+    if plan.status == STATUS_EXIT:
+        return None
+    due = plan.pred_t[1] if len(plan.pred_t) > 1 else plan.t
+    return t_s - float(due)
+
+
+def is_stale(track, t_s: float, params: Params) -> bool:
+    """Whether the bounds must assume the braking envelope of ``track``'s last known state."""
+    if params.safety.stale_rule == "off":
+        return False
+    over = overdue_s(track, t_s)
+    return over is not None and over > params.safety.max_overdue_s
+
+
+def apply_envelope(track, positions: np.ndarray, t: np.ndarray, v: np.ndarray,
+                   params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """``t``, ``v`` at ``positions`` with every position ahead of the last known one replaced
+    by the braking envelope of the last known state (never earlier than the plan said)."""
+    road = params.road
+    plan = track.plans[-1]
+    kbar = len(track.plans) - 1
+    n = np.asarray(positions, dtype=int)
+    ahead = n > kbar
+    if not ahead.any():
+        return t, v
+    t_env, v_env = braking_envelope(plan.t, plan.v, (n[ahead] - kbar) * road.ds_m, road)
+    t = np.array(t, dtype=float)
+    v = np.array(v, dtype=float)
+    known = np.isfinite(t[ahead])
+    t[ahead] = np.where(known, np.maximum(t[ahead], t_env), t_env)
+    v[ahead] = np.where(known, np.minimum(v[ahead], v_env), v_env)
+    return t, v
