@@ -303,12 +303,14 @@ class SafetySettings:
     """
 
     max_overdue_s: float = 0.5  # [s, sim] [chosen] age beyond a plan's due update
-    stale_rule: str = "envelope"  # "envelope": the braking envelope; "off": trust the plan
+    # "stop_ready": the envelope binds once the CAV could not otherwise still stop in time;
+    # "envelope": it binds at once; "off": trust every plan (the paper's Assumption 1)
+    stale_rule: str = "stop_ready"
 
     def __post_init__(self) -> None:
         _positive("safety", max_overdue_s=self.max_overdue_s)
-        if self.stale_rule not in ("envelope", "off"):
-            raise ConfigError(f"safety.stale_rule must be 'envelope' or 'off', got "
+        if self.stale_rule not in ("stop_ready", "envelope", "off"):
+            raise ConfigError(f"safety.stale_rule must be 'stop_ready', 'envelope' or 'off', got "
                               f"{self.stale_rule!r}")
 
 

@@ -45,7 +45,12 @@ from signalfree.common.params import Params
 from signalfree.common.plant import VehicleState
 from signalfree.common.scenario import DEFAULT_ENTRY_MARGIN_S, entry_gap_s
 from signalfree.vehicle_agent.mpc import TimeBounds
-from signalfree.vehicle_agent.safe_state import apply_envelope, is_stale
+from signalfree.vehicle_agent.safe_state import (
+    apply_envelope,
+    can_still_stop,
+    is_stale,
+    stop_point_m,
+)
 
 
 class PredecessorTrack:
@@ -215,16 +220,24 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
     used: list[tuple[str, int]] = []
     stale: list[str] = []
 
-    def times(track: PredecessorTrack, at: np.ndarray):
+    here_m = state.k * road.ds_m
+    speed = state.speed_mps(params.body.mass_kg)
+
+    def times(track: PredecessorTrack, at: np.ndarray, obstacle_m: float | None):
+        """``obstacle_m``: where this CAV must stop short of if the plan is stale (None: the
+        predecessor's rest point on its envelope)."""
         view = track.known_at(state.t_s)
         t, v, u = view.times_at(at, state.t_s, latest=latest)
         if view.plans and is_stale(view, state.t_s, params):
-            t, v = apply_envelope(view, at, t, v, params)
-            stale.append(track.vid)
+            where = stop_point_m(view, params) if obstacle_m is None else obstacle_m
+            if params.safety.stale_rule == "envelope" or not can_still_stop(
+                    here_m, speed, where, params):
+                t, v = apply_envelope(view, at, t, v, params)
+                stale.append(track.vid)
         return t, v, u
 
     if leader is not None:
-        t, v, u = times(leader, positions)
+        t, v, u = times(leader, positions, None)
         in_road = positions <= road.exit_step  # past L+S the lanes no longer constrain
         rear_t = np.where(in_road, t, np.nan)
         rear_v = np.where(in_road, v, np.nan)
@@ -232,12 +245,13 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
             used.append(u)
     lat_exit = opp_entry = opp_exit = None
     if lateral is not None:
-        t, _, u = times(lateral, np.array([road.exit_step]))
+        t, _, u = times(lateral, np.array([road.exit_step]), road.control_zone_m)
         lat_exit = float(t[0]) if np.isfinite(t[0]) else None
         if u:
             used.append(u)
     if opposite is not None:
-        t, _, u = times(opposite, np.array([road.entry_step, road.exit_step]))
+        t, _, u = times(opposite, np.array([road.entry_step, road.exit_step]),
+                        road.control_zone_m)
         opp_entry = float(t[0]) if np.isfinite(t[0]) else None
         opp_exit = float(t[1]) if np.isfinite(t[1]) else None
         if u:

@@ -9,18 +9,27 @@ dead process, a lost coordinator), and the bounds assume the worst the predecess
 done since its last known state (position k̄, time t(k̄), speed v(k̄)): brake at a_min down to
 v_min, then crawl at v_min — its **braking envelope**, the latest it can be at every position
 ahead (:func:`braking_envelope`). Behind a stale leader this is a rear-end bound the follower
-can keep only by being able to stop behind the envelope; a stale lateral or opposite
+can keep only by stopping behind the envelope's rest point; a stale lateral or opposite
 predecessor that has not been seen to leave the merging zone keeps occupying it (its exit
-time on the envelope is ~L/v_min away), so the follower plans to stop before the merging
-zone. That plan, which needs no new information to stay safe, is the CAV's fallback; it
-holds it until a fresh plan arrives (then the normal bounds return at the next step) or the
-predecessor is seen to exit or to vanish (``neighbours``: stopped where last seen, cleared
-after the vanished hold).
+time on the envelope is ~L/v_min away), so the follower must stop before the merging zone.
+
+The CAV's fallback is to brake at a_min: with ``safety.stale_rule = "stop_ready"`` (the
+default) the envelope binds only once the CAV could no longer stop short of the obstacle
+(the leader's rest point, or the merging zone's entry, less one grid step) after its next
+step taken at any speed (:func:`can_still_stop`); until then it keeps planning on the last
+plan, always able to fall back. ``"envelope"`` makes it bind at once. It holds the fallback
+until a fresh plan arrives (the normal bounds return at its next step) or the predecessor is
+seen to exit or to vanish (``neighbours``: stopped where last seen, cleared after the
+vanished hold). The ``safe_state`` and ``recovered`` events mark where the envelope starts
+and stops binding.
 
 Positions the predecessor has already passed keep their applied times, and a predecessor
 seen to exit is never stale. A perfect channel never makes a plan stale: a plan is current in
 deterministic mode until the next one is known (the first planned step is exact to < 1 ms).
 ``safety.stale_rule = "off"`` trusts every plan (the paper's Assumption 1).
+
+Known limits: v_min > 0 in this model, so "stopped" is a crawl at v_min (2 m take 20 s) and
+a CAV re-plans only at grid positions: a fallback taken costs tens of seconds.
 
 Use::
 
@@ -30,6 +39,8 @@ Use::
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -71,11 +82,32 @@ def overdue_s(track, t_s: float) -> float | None:
 
 
 def is_stale(track, t_s: float, params: Params) -> bool:
-    """Whether the bounds must assume the braking envelope of ``track``'s last known state."""
+    """Whether ``track``'s plan is stale at ``t_s`` (its braking envelope may have to bind)."""
     if params.safety.stale_rule == "off":
         return False
     over = overdue_s(track, t_s)
     return over is not None and over > params.safety.max_overdue_s
+
+
+def stop_point_m(track, params: Params) -> float:
+    """Where a stale predecessor comes to rest at the latest on its braking envelope [m]
+    (from its last known state; v_min counts as rest)."""
+    road = params.road
+    plan = track.plans[-1]
+    v0 = max(float(plan.v), road.v_min_mps)
+    return (len(track.plans) - 1) * road.ds_m + (v0**2 - road.v_min_mps**2) / (
+        2.0 * abs(road.a_min_mps2))
+
+
+def can_still_stop(position_m: float, speed_mps: float, obstacle_m: float,
+                   params: Params) -> bool:
+    """Whether a CAV at ``position_m`` and ``speed_mps`` can take its next grid step at any
+    speed its plan may choose (up to a_max) and still stop (v_min) one grid step short of
+    ``obstacle_m`` by braking at a_min: then the envelope need not bind yet."""
+    road = params.road
+    v1 = min(math.sqrt(speed_mps**2 + 2.0 * road.a_max_mps2 * road.ds_m), road.v_max_mps)
+    brake_m = max(0.0, v1**2 - road.v_min_mps**2) / (2.0 * abs(road.a_min_mps2))
+    return position_m + road.ds_m + brake_m + road.ds_m <= obstacle_m
 
 
 def apply_envelope(track, positions: np.ndarray, t: np.ndarray, v: np.ndarray,
