@@ -56,7 +56,7 @@ ENTRY_SEPARATION_S = 1e-3  # [s] Assumption 2: least difference between two admi
 _TIME_EPS_S = 1e-9  # [s] float slack in the entry checks (the rule itself lands exactly)
 
 _TOP_KEYS = ("seed", "rate_veh_h_lane", "fleet", "n_vehicles", "entry_rule", "entry_margin_s",
-             "vehicle", "params")
+             "vehicle", "params", "network", "fault")
 _VEHICLE_KEYS = ("arrival_s", "v0_mps", "direction", "vtype", "vid")
 _DICT_KEYS = ("schema", "seed", "rate_veh_h_lane", "fleet", "entry_rule", "entry_margin_s",
               "source", "param_overrides", "vehicles")
@@ -488,6 +488,10 @@ class ScenarioFile:
     traffic: Mapping[str, Any]
     vehicles: tuple[Mapping[str, Any], ...] | None
     params: Mapping[str, Any]
+    # [network] and [[fault]], untouched: checked by launch/configuration.py (the channel,
+    # common/channel.py; the faults, launch/faults.py)
+    network: Mapping[str, Any] = field(default_factory=dict)
+    faults: tuple[Mapping[str, Any], ...] = ()
 
     @property
     def where(self) -> str:
@@ -568,7 +572,14 @@ def read_toml(path: str | Path) -> ScenarioFile:
             raise ConfigError(
                 f"{where}: n_vehicles = {n} but the file lists {len(listed)} vehicles")
         vehicles = tuple(listed)
-    return ScenarioFile(path=path, traffic=traffic, vehicles=vehicles, params=params)
+    network = data.get("network", {})
+    if not isinstance(network, dict):
+        raise ConfigError(f"{where}: [network] must be a table")
+    faults = data.get("fault", [])
+    if not isinstance(faults, list) or not all(isinstance(f, dict) for f in faults):
+        raise ConfigError(f"{where}: 'fault' must be an array of tables ([[fault]])")
+    return ScenarioFile(path=path, traffic=traffic, vehicles=vehicles, params=params,
+                        network=network, faults=tuple(faults))
 
 
 def load_toml(path: str | Path, road: RoadParams | None = None,

@@ -45,10 +45,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from signalfree.common.channel import ChannelParams
 from signalfree.common.errors import ConfigError, UnknownKeyError
 from signalfree.common.params import FORMULATIONS, Params
 from signalfree.common.scenario import (FLEETS, MAX_VEHICLES, TRAFFIC_DEFAULTS, Scenario,
                                         generate, read_toml)
+from signalfree.launch.faults import Fault, parse_faults
 
 DEFAULT = "default"
 CLI_SET = "cli --set"
@@ -56,6 +58,26 @@ CLI_SET = "cli --set"
 TRAFFIC_FLAGS: Mapping[str, tuple[str, str]] = {
     "vehicles": ("--vehicles", "n_vehicles"), "rate": ("--rate", "rate_veh_h_lane"),
     "seed": ("--seed", "seed"), "fleet": ("--fleet", "fleet")}
+# channel flag (its dest) -> (its option string, the [network] key it sets)
+NETWORK_FLAGS: Mapping[str, tuple[str, str]] = {
+    "network": ("--network", "preset"), "loss": ("--loss", "loss"),
+    "burst_len": ("--burst-len", "burst_len_msgs"), "delay_ms": ("--delay-ms", "delay_ms"),
+    "jitter_ms": ("--jitter-ms", "jitter_ms"), "network_seed": ("--network-seed", "seed")}
+
+
+def add_network_arguments(parser: argparse.ArgumentParser) -> None:
+    """The channel flags (``signalfree run``), over the scenario's ``[network]`` table."""
+    from signalfree.common.channel import PRESETS
+
+    g = parser.add_argument_group("channel model (common/channel.py; default: perfect)")
+    g.add_argument("--network", choices=tuple(PRESETS), metavar="PRESET",
+                   help=f"a named channel: {', '.join(PRESETS)}")
+    g.add_argument("--loss", type=float, metavar="P", help="probability a message is lost")
+    g.add_argument("--burst-len", type=float, metavar="MSGS",
+                   help="mean length of a loss burst (default 3; bursty loss)")
+    g.add_argument("--delay-ms", type=float, metavar="D", help="mean delay [ms]")
+    g.add_argument("--jitter-ms", type=float, metavar="J", help="uniform jitter ± J [ms]")
+    g.add_argument("--network-seed", type=int, metavar="N", help="seed of the channel")
 
 
 @dataclass(frozen=True)
@@ -71,10 +93,14 @@ class Configuration:
     params: Params
     scenario: Scenario | None
     sources: Mapping[str, str]
+    network: ChannelParams = ChannelParams()  # the channel model (perfect by default)
+    faults: tuple[Fault, ...] = ()  # the scenario file's [[fault]] entries
 
     def to_dict(self) -> dict[str, Any]:
         return {"params": self.params.to_dict(),
                 "scenario": None if self.scenario is None else self.scenario.to_dict(),
+                "network": self.network.to_dict(),
+                "faults": [f.to_dict() for f in self.faults],
                 "sources": dict(self.sources)}
 
 
@@ -116,23 +142,28 @@ def from_args(args: argparse.Namespace, *, traffic: bool = True) -> Configuratio
     given). ``traffic=False``: the command has no traffic flags and needs a scenario only if
     ``--scenario`` is given."""
     flags = {name: getattr(args, name, None) for name in TRAFFIC_FLAGS} if traffic else {}
+    network = {name: getattr(args, name) for name in NETWORK_FLAGS
+               if getattr(args, name, None) is not None}
     return load(formulation=getattr(args, "formulation", None) or "corrected",
                 params_file=getattr(args, "params", None),
                 scenario_file=getattr(args, "scenario", None),
-                settings=getattr(args, "set", None) or (), traffic=traffic, **flags)
+                settings=getattr(args, "set", None) or (), traffic=traffic,
+                network=network, **flags)
 
 
 def load(*, formulation: str = "corrected", params_file: str | Path | None = None,
          scenario_file: str | Path | None = None, settings: Sequence[str] = (),
          vehicles: int | None = None, rate: float | None = None, seed: int | None = None,
-         fleet: str | None = None, traffic: bool = True) -> Configuration:
+         fleet: str | None = None, traffic: bool = True,
+         network: Mapping[str, Any] | None = None) -> Configuration:
     """The final configuration; see the module docstring for the precedence.
 
     ``formulation``: a key of ``common.params.FORMULATIONS`` (``--formulation``).
     ``settings``: ``GROUP.KEY=VALUE`` strings (``--set``); VALUE is read as a TOML value, or
     taken as a bare string when it is not one (``solver.braking_bound=paper``). The traffic
     arguments are the flags' values, None when not given. ``traffic=False``: no scenario
-    unless ``scenario_file``.
+    unless ``scenario_file``. ``network``: the channel flags given (dests of
+    :data:`NETWORK_FLAGS`), over the scenario's ``[network]`` table.
     """
     given = {name: value for name, value in
              (("vehicles", vehicles), ("rate", rate), ("seed", seed), ("fleet", fleet))
@@ -186,7 +217,36 @@ def load(*, formulation: str = "corrected", params_file: str | Path | None = Non
                             fleet=values["fleet"], road=params.road, body=params.body,
                             entry_rule=values["entry_rule"],
                             entry_margin_s=values["entry_margin_s"])
-    return Configuration(params=params, scenario=scenario, sources={**sources, **traffic_sources})
+    channel, network_sources = _network(file, network or {})
+    faults: tuple[Fault, ...] = ()
+    if file is not None and file.faults:
+        faults = parse_faults(file.faults, [v.vid for v in scenario.vehicles], where=file.where)
+    return Configuration(params=params, scenario=scenario,
+                         sources={**sources, **traffic_sources, **network_sources},
+                         network=channel, faults=faults)
+
+
+def _network(file, flags: Mapping[str, Any]) -> tuple[ChannelParams, dict[str, str]]:
+    """The channel: the scenario's ``[network]`` (a preset first, then its keys), then the
+    flags (``--network`` preset first, then the others), each level checked as applied."""
+    table: dict[str, Any] = {}
+    sources: dict[str, str] = {}
+    levels = []
+    if file is not None and file.network:
+        levels.append((file.network, file.where, f"[network] of {file.where}"))
+    if flags:
+        levels.append(({NETWORK_FLAGS[name][1]: value for name, value in flags.items()},
+                       "cli", " ".join(NETWORK_FLAGS[name][0] for name in flags)))
+    for layer, source, where in levels:
+        layer = dict(layer)
+        preset = layer.pop("preset", None)
+        if preset is not None:
+            table = {"preset": preset}
+            sources = {"network.preset": source}
+        ChannelParams.from_dict({**table, **layer}, where=where)  # names the level at fault
+        table.update(layer)
+        sources.update({f"network.{key}": source for key in layer})
+    return ChannelParams.from_dict(table), sources
 
 
 # -- the levels ------------------------------------------------------------------------------

@@ -55,7 +55,10 @@ BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from signalfree.launch.configuration import add_arguments as add_configuration
 
+    from signalfree.launch.configuration import add_network_arguments
+
     add_configuration(p)  # --params --scenario --set --vehicles --rate --seed --fleet
+    add_network_arguments(p)  # --network --loss --burst-len --delay-ms --jitter-ms
     p.add_argument("--out", type=Path, help="log file (default signalfree-<run id>.mcap)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     from signalfree.launch.recorder import add_split_arguments
@@ -100,6 +103,10 @@ class RunConfig:
     # launcher kills -9 the recorder once the log on disk holds at least this many plans.
     kill_after: dict = field(default_factory=dict)
     kill_recorder_at_plans: int | None = None
+    # The channel on every CAV's relayed plans (common.channel.ChannelParams; None: perfect)
+    # and the scenario's faults (launch.faults.Fault: kill a CAV at its own sim time).
+    network: object | None = None
+    faults: tuple = ()
     recorder_flush_interval_s: float = 1.0  # [s wall] RecorderConfig.flush_interval_s
     measure_relay: bool = False  # benchmarks: receipt time of every plan and of its relays
     routers: int = 1  # linked routers on loopback (launch/mesh.py), 1..8
@@ -143,6 +150,7 @@ def build_config(args: argparse.Namespace) -> RunConfig:
                      args.price, args.timeout, not args.no_progress and not args.json,
                      args.foxglove, args.overwrite, sources=dict(configuration.sources),
                      routers=check_router_count(args.routers), order=args.order,
+                     network=configuration.network, faults=configuration.faults,
                      **split_limits(args))
 
 
@@ -156,6 +164,8 @@ def print_config(config: RunConfig) -> None:
         "order": config.order,
         "scenario": config.scenario.to_dict(),
         "params": config.params.to_dict(),
+        "network": None if config.network is None else config.network.to_dict(),
+        "faults": [f.to_dict() for f in config.faults],
         "sources": config.sources,
         "zenoh": {"router": json.loads(config_text(router_config_dict(7447))),
                   "client": json.loads(config_text(client_config_dict("tcp/127.0.0.1:7447")))},
@@ -372,6 +382,9 @@ def main(config: RunConfig) -> tuple[dict, int]:
             # real time: sim time 0 is once every agent is likely up (they start one by one)
             epoch = time.time() + 1.0 + 0.3 * n if config.realtime else 0.0
             params_dict = params.to_dict()
+            network = (None if config.network is None or config.network.perfect
+                       else config.network.to_dict())
+            crash_at_s = {f.target: f.at_s for f in config.faults if f.kind == "kill"}
             ready_s = []
             # one after the other, each once the previous one is ready: twenty sessions
             # opening at once on two cores would only slow every one of them down
@@ -379,7 +392,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 spec = AgentSpec.of(sc, v.vid)
                 cfg = AgentConfig(agent_endpoints[v.vid], config.run_id, spec, params_dict,
                                   config.realtime, epoch,
-                                  crash_at_k=config.kill_after.get(v.vid))
+                                  crash_at_k=config.kill_after.get(v.vid),
+                                  crash_at_s=crash_at_s.get(v.vid), network=network)
                 p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{v.vid}")
                 t0 = time.perf_counter()
                 p.start()
@@ -440,7 +454,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
     if code == 0:
         if not summary["safety"]["ok"]:
             code = 1
-        elif stats.get("agent_exitcodes") and not config.kill_after:
+        elif stats.get("agent_exitcodes") and not (config.kill_after or config.faults):
             code = 3
     return summary, code
 

@@ -352,6 +352,9 @@ class AgentConfig:
     # to the bus, as a crash would; None: never. Whether that last plan leaves the process
     # before the kill is up to Zenoh's transmit queue.
     crash_at_k: int | None = None
+    # The same, at the first plan at or past its own sim time crash_at_s (a scenario's
+    # [[fault]]); a time after its exit is skipped with a warning.
+    crash_at_s: float | None = None
     # the channel on the plans relayed to it (ChannelParams.to_dict()); None: a perfect one
     network: dict | None = None
 
@@ -359,6 +362,10 @@ class AgentConfig:
         k = self.crash_at_k
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
             raise ConfigError(f"crash_at_k must be an integer >= 0 or None, got {k!r}")
+        s = self.crash_at_s
+        if s is not None and (isinstance(s, bool) or not isinstance(s, (int, float))
+                              or not math.isfinite(s) or s < 0):
+            raise ConfigError(f"crash_at_s must be a number >= 0 or None, got {s!r}")
 
 
 def main(config: AgentConfig) -> int:
@@ -394,6 +401,11 @@ def main(config: AgentConfig) -> int:
         if realtime:  # appear on the road at the admission time, in real time
             time.sleep(max(0.0, wall_of(spec.admit_s) - time.time()))
         core.announce()
+        crash_at_s = config.crash_at_s
+        if crash_at_s is not None and crash_at_s < spec.admit_s:
+            log.warning("%s: fault at %.3f s skipped: it is admitted at %.3f s", spec.vid,
+                        crash_at_s, spec.admit_s)
+            crash_at_s = None
         try:
             while not core.done:
                 with core.changed:
@@ -408,6 +420,12 @@ def main(config: AgentConfig) -> int:
                 plan = core.advance()
                 if plan.k == config.crash_at_k:
                     _crash(spec.vid, plan.k)
+                if crash_at_s is not None and plan.t >= crash_at_s:
+                    if core.done:
+                        log.warning("%s: fault at %.3f s skipped: it has exited", spec.vid,
+                                    crash_at_s)
+                    else:
+                        _crash(spec.vid, plan.k)
         finally:
             core.stop()
             bus.close()
