@@ -58,7 +58,7 @@ from typing import Any
 
 from signalfree.common.errors import ConfigError, LogError
 from signalfree.common.keys import parse_key, split_topic
-from signalfree.common.messages import EventMessage, PlanMessage
+from signalfree.common.messages import AssignMessage, EventMessage, PlanMessage
 from signalfree.common.params import Params, RoadParams
 from signalfree.common.scenario import Scenario
 from signalfree.common.vocabulary import EventName
@@ -107,6 +107,7 @@ class RunLog:
     events: list[EventMessage] = field(default_factory=list)  # every decodable event, in order
     undecodable_events: int = 0  # event-topic payloads that did not decode (skipped)
     skipped: dict[str, int] = field(default_factory=dict)  # plan+event payloads, by reason
+    assigned_orders: dict[str, int] = field(default_factory=dict)  # vid -> the coordinator's
 
     @property
     def parts(self) -> list[PartInfo]:
@@ -140,7 +141,8 @@ class RunLog:
         if cached is None or cached.price != point:
             cached = assess(self.plans, self.params or Params(), scenario=self.scenario,
                             price=point, undecodable=self.undecodable,
-                            duplicate_plans=self.duplicates)
+                            duplicate_plans=self.duplicates,
+                            assigned_orders=self.assigned_orders or None)
             self._assessments[point.period] = cached
         return cached
 
@@ -241,6 +243,13 @@ def open_log(path: str | os.PathLike[str]) -> RunLog:
                 else:
                     run.undecodable_events += 1
                     skipped[reason or SKIP_UNDECODABLE] += 1
+                continue
+            if parsed is not None and parsed.kind == "assign":
+                assign, _ = decode_payload(rec.payload)
+                if not isinstance(assign, AssignMessage):
+                    continue  # the plans still say their order
+                if assign.vid == parsed.vid:  # a replayed assignment repeats the first
+                    run.assigned_orders.setdefault(assign.vid, assign.order)
                 continue
             vid = parsed.vid if parsed is not None and parsed.kind == "plan" else None
             if vid is None:

@@ -40,12 +40,19 @@ Warnings: those of ``safety.py`` and, from the plans themselves, ``relax_gap`` (
 above ``tolerances.relax_gap``), ``slack`` (a time bound violated by more than
 ``solver.slack_tol_s``), ``fallback`` (steps with a fallback status), ``no_plans`` (a CAV of
 the scenario that published nothing), ``not_in_scenario``, ``undecodable`` and
-``duplicate_plans`` (skipped messages of the log), ``cost`` (a trip that cannot be priced).
+``duplicate_plans`` (skipped messages of the log), ``cost`` (a trip that cannot be priced),
+``order_mismatch`` (a CAV's plans carry another crossing order than the coordinator's
+assignment in the log; the order rules use the assignment).
+
+**Faults.** A CAV that stopped publishing (a killed process) is ``incomplete``, not a
+violation: its record is checked as far as it goes (a CAV inside the merging zone at its last
+record is taken to occupy it until then), and the travel time is over completed trips only.
 Nothing here raises on a broken log: a broken invariant is a finding.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -238,8 +245,13 @@ def _travel_time(trip: Trip, arrival_s: float | None, exit_step: int) -> TravelT
 def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
            scenario: Scenario | None = None, price: PricePoint | None = None,
            cost_model: CostModel | None = None, undecodable: int = 0,
-           duplicate_plans: int = 0) -> Assessment:
+           duplicate_plans: int = 0,
+           assigned_orders: Mapping[str, int] | None = None) -> Assessment:
     """Assess a run from each CAV's plan messages (see the module docstring).
+
+    ``assigned_orders``: vid -> the crossing order the coordinator assigned (the log's
+    assignments). Given, the order rules are checked against it, and a CAV whose plans carry
+    another order is an ``order_mismatch`` warning; else against the plans' own ``order``.
 
     ``undecodable`` and ``duplicate_plans`` are counts of plan messages the caller skipped
     (a log reader's), reported as warnings. Raises :class:`ConfigError` only for a ``price``
@@ -256,7 +268,15 @@ def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
     trajectories = []
     for trip in trips.values():
         try:
-            trajectories.append(trip.trajectory())
+            trajectory = trip.trajectory()
+            assigned = None if assigned_orders is None else assigned_orders.get(trip.vid)
+            if assigned is not None and assigned != trajectory.order:
+                extra_w.append(Finding(
+                    "order_mismatch", trip.vid, None, None, None, math.nan,
+                    f"{trip.vid}: its plans carry order {trajectory.order}, the coordinator "
+                    f"assigned {assigned}; checked against the assignment"))
+                trajectory = dataclasses.replace(trajectory, order=int(assigned))
+            trajectories.append(trajectory)
         except ValueError as exc:
             extra_v.append(Finding("unchecked", trip.vid, None, None, None, math.nan,
                                    f"{trip.vid}: its record cannot be checked ({exc})"))
