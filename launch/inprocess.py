@@ -38,6 +38,7 @@ class InProcessResult:
     ordering: dict = field(default_factory=dict)  # Coordinator.ordering_stats()
     killed: dict = field(default_factory=dict)  # vid -> k of its last plan
     safe_state_steps: dict = field(default_factory=dict)  # vid -> steps on a stale bound
+    channel_counts: dict = field(default_factory=dict)  # vid -> {"delivered", "lost"}
 
 
 def agent_specs(scenario: Scenario) -> list[AgentSpec]:
@@ -108,6 +109,7 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             agent.stop()
             result.agent_dropped[agent.spec.vid] = dict(agent.stats.dropped)
             result.safe_state_steps[agent.spec.vid] = agent.safe_state_steps
+            result.channel_counts[agent.spec.vid] = dict(getattr(agent.bus, "counts", {}))
         result.coordinator = coordinator.counters.to_dict()
         result.ordering = coordinator.ordering_stats()
         coordinator.close()
