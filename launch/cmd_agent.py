@@ -33,8 +33,13 @@ def agent_config(args: argparse.Namespace, configuration):
         raise ConfigError(f"no vehicle {args.vid!r} in the scenario") from None
     spec = AgentSpec.of(configuration.scenario, v.vid)
     epoch = args.wall_epoch if args.wall_epoch is not None else time.time()
+    network = configuration.network
+    crash_at_s = next((f.at_s for f in configuration.faults
+                       if f.kind == "kill" and f.target == spec.vid), None)
     return AgentConfig(args.endpoint, args.run_id, spec, configuration.params.to_dict(),
-                       args.realtime, epoch, allow_remote=args.allow_remote)
+                       args.realtime, epoch, allow_remote=args.allow_remote,
+                       crash_at_s=crash_at_s,
+                       network=None if network.perfect else network.to_dict())
 
 
 def command(args: argparse.Namespace) -> int:

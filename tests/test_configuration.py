@@ -107,7 +107,7 @@ def test_node_commands_resolve_what_run_resolves(capsys, tmp_path, scenario_file
     flags = tuple(f.format(scenario=scenario_file, params=params_file) for f in flags)
     run = cli_json(capsys, "run", *flags, "--print-config")
     ours = cli_json(capsys, *NODE_ARGV[node], *flags, "--print-config")
-    assert ours == {k: run[k] for k in ("params", "scenario", "sources")}
+    assert ours == {k: run[k] for k in ("params", "scenario", "network", "faults", "sources")}
 
 
 def test_node_processes_get_the_scenario_params(tmp_path, scenario_file):
@@ -144,7 +144,7 @@ def test_compose_recorder_records_the_default_scenario():
 def test_solo_scenario_takes_its_params(capsys, scenario_file):
     run = cli_json(capsys, "run", "--scenario", str(scenario_file), "--print-config")
     solo = cli_json(capsys, "solo", "--scenario", str(scenario_file), "--print-config")
-    assert solo == {k: run[k] for k in ("params", "scenario", "sources")}
+    assert solo == {k: run[k] for k in ("params", "scenario", "network", "faults", "sources")}
     # and the trip is checked against them: v0 = 14 is above the file's v_max = 13
     err = cli_error(capsys, "solo", "--type", "cv", "--v0", "14", "--scenario", str(scenario_file))
     assert "[0.1, 13]" in err
