@@ -75,6 +75,5 @@ def test_the_order_audit_uses_the_coordinators_assignments(fault_free):
     first, second = sorted(order, key=order.get)[:2]
     swapped = {**order, first: order[second], second: order[first]}
     a = assess(plans, P, scenario=SC, assigned_orders=swapped)
-    kinds = {f.kind for f in a.verdict.violations}
-    assert "order" in kinds or "lateral" in kinds or "rear_end" in kinds
-    assert {f.vid for f in a.verdict.warnings if f.kind == "order_mismatch"} == {first, second}
+    assert {f.vid for f in a.verdict.violations if f.kind == "order_mismatch"} == \
+        {first, second}

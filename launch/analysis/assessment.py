@@ -40,9 +40,10 @@ Warnings: those of ``safety.py`` and, from the plans themselves, ``relax_gap`` (
 above ``tolerances.relax_gap``), ``slack`` (a time bound violated by more than
 ``solver.slack_tol_s``), ``fallback`` (steps with a fallback status), ``no_plans`` (a CAV of
 the scenario that published nothing), ``not_in_scenario``, ``undecodable`` and
-``duplicate_plans`` (skipped messages of the log), ``cost`` (a trip that cannot be priced),
-``order_mismatch`` (a CAV's plans carry another crossing order than the coordinator's
-assignment in the log; the order rules use the assignment).
+``duplicate_plans`` (skipped messages of the log), ``cost`` (a trip that cannot be priced).
+One more violation, with the log's assignments: ``order_mismatch`` (a CAV's plans carry
+another crossing order than the coordinator assigned it; the order rules are checked on the
+plans' orders, so together they hold for the coordinator's record).
 
 **Faults.** A CAV that stopped publishing (a killed process) is ``incomplete``, not a
 violation: its record is checked as far as it goes (a CAV inside the merging zone at its last
@@ -52,7 +53,6 @@ Nothing here raises on a broken log: a broken invariant is a finding.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -250,8 +250,8 @@ def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
     """Assess a run from each CAV's plan messages (see the module docstring).
 
     ``assigned_orders``: vid -> the crossing order the coordinator assigned (the log's
-    assignments). Given, the order rules are checked against it, and a CAV whose plans carry
-    another order is an ``order_mismatch`` warning; else against the plans' own ``order``.
+    assignments). A CAV whose plans carry another order is an ``order_mismatch`` violation,
+    so the order rules, checked on the plans' orders, hold for the coordinator's record.
 
     ``undecodable`` and ``duplicate_plans`` are counts of plan messages the caller skipped
     (a log reader's), reported as warnings. Raises :class:`ConfigError` only for a ``price``
@@ -271,11 +271,10 @@ def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
             trajectory = trip.trajectory()
             assigned = None if assigned_orders is None else assigned_orders.get(trip.vid)
             if assigned is not None and assigned != trajectory.order:
-                extra_w.append(Finding(
+                extra_v.append(Finding(
                     "order_mismatch", trip.vid, None, None, None, math.nan,
                     f"{trip.vid}: its plans carry order {trajectory.order}, the coordinator "
-                    f"assigned {assigned}; checked against the assignment"))
-                trajectory = dataclasses.replace(trajectory, order=int(assigned))
+                    f"assigned {assigned}"))
             trajectories.append(trajectory)
         except ValueError as exc:
             extra_v.append(Finding("unchecked", trip.vid, None, None, None, math.nan,
