@@ -160,6 +160,9 @@ class VanishDecision:
     event: EventMessage
     payload: bytes  # event.encode(), also appended to the CAV's history
     targets: tuple[str, ...]  # current dependents
+    # (dependent, predecessor of the vanished CAV) pairs: the dependent now gets that
+    # predecessor's information set too (send its history after the event)
+    inherited: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass
@@ -504,11 +507,30 @@ class ExchangeBook:
                   "assigned": cav.assign is not None,
                   "order": cav.assign.order if cav.assign is not None else None,
                   "direction": cav.announce.direction}
+        # The exchange rule's chain must not break where vid was: each dependent inherits
+        # vid's own predecessors (their role for it by direction), so it still learns of
+        # every CAV before vid that it could meet (issue 11).
+        inherited: list[tuple[str, str]] = []
+        inherit: dict[str, list[list[str]]] = {}
+        for dep in cav.dependents:
+            d_dir = self._cavs[dep].announce.direction
+            for pred in (cav.preds or ()):
+                if pred == dep or pred not in self._cavs:
+                    continue
+                p_dir = self._cavs[pred].announce.direction
+                role = ("leader" if p_dir == d_dir else
+                        "opposite" if p_dir == OPPOSITE[d_dir] else "lateral")
+                inherit.setdefault(dep, []).append([role, pred])
+                if dep not in self._cavs[pred].dependents:
+                    self._cavs[pred].dependents.append(dep)
+                    inherited.append((dep, pred))
+        if inherit:
+            detail["inherit"] = inherit
         event = EventMessage(event=EventName.VANISHED, vid=vid, t=t, source=SOURCE, detail=detail)
         payload = event.encode()
         # Appended to I_vid so that a dependent assigned later still learns it.
         cav.history.append(payload)
-        return VanishDecision(vid, event, payload, tuple(cav.dependents))
+        return VanishDecision(vid, event, payload, tuple(cav.dependents), tuple(inherited))
 
     def vanished_unannounced(self, vid: str) -> tuple[AssignMessage, ...] | None:
         """A roster CAV went away before announcing: skip it and return the assignments that

@@ -364,6 +364,9 @@ class Coordinator:
                 self._events[EventName.VANISHED] = self._events.get(EventName.VANISHED, 0) + 1
                 for target in decision.targets:
                     self._relay(target, decision.payload)
+                for target, pred in decision.inherited:  # its predecessors' sets, history first
+                    for payload in self._book.history(pred):
+                        self._relay(target, payload)
             else:
                 released = self._book.vanished_unannounced(vid)
                 if released is not None:

@@ -109,6 +109,8 @@ class AgentCore:
         self.entered = False  # the entry hold has been decided
         self.hold_s_applied = 0.0
         self.stale: tuple[str, ...] = ()  # predecessors on their braking envelope (safe_state)
+        # predecessors inherited from a vanished one (its h, q, p): vid -> role for this CAV
+        self.inherited: dict[str, str] = {}
         self.safe_state_steps = 0  # steps planned with at least one stale predecessor
 
     # -- bus --------------------------------------------------------------------------------
@@ -220,6 +222,11 @@ class AgentCore:
             track = self.tracks.get(msg.vid)
             if track is not None:
                 track.mark_vanished()
+                # the exchange rule's chain goes on through its own predecessors
+                for role, pred in msg.detail.get("inherit", {}).get(self.spec.vid, []):
+                    if pred not in self.tracks and role in ("leader", "lateral", "opposite"):
+                        self.tracks[pred] = PredecessorTrack(pred, self.p, hold_s=self.hold_s)
+                        self.inherited[pred] = role
                 log.warning("%s: predecessor %s vanished; treating it as stopped at its "
                             "last position for %.1f s", self.spec.vid, msg.vid, self.hold_s)
                 self.bus.publish(self.keys.event(), EventMessage(
@@ -305,7 +312,9 @@ class AgentCore:
         with self.changed:
             h, q, o = self.predecessors_at(state.t_s)
             prov = build_bounds(state, self.p, leader=self._track(h), lateral=self._track(q),
-                                opposite=self._track(o), latest=self.realtime)
+                                opposite=self._track(o), latest=self.realtime,
+                                inherited=[(role, self.tracks[vid])
+                                           for vid, role in self.inherited.items()])
         self._note_safe_state(prov.stale, state.t_s)
         step = self.ctl.step(prov.bounds)
         r = step.result
@@ -463,5 +472,5 @@ def _crash(vid: str, k: int) -> None:
     """Fault injection: die as a ``kill -9`` would, with no clean-up of any kind."""
     import signal
 
-    log.warning("%s: crash_at_k=%d reached: SIGKILL to itself", vid, k)
+    log.warning("%s: fault injected after its plan of k=%d: SIGKILL to itself", vid, k)
     os.kill(os.getpid(), signal.SIGKILL)

@@ -35,6 +35,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -206,11 +207,15 @@ class BoundsWithProvenance:
 
 def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrack | None,
                  lateral: PredecessorTrack | None, opposite: PredecessorTrack | None,
-                 latest: bool = False) -> BoundsWithProvenance:
+                 latest: bool = False,
+                 inherited: Sequence[tuple[str, PredecessorTrack]] = ()
+                 ) -> BoundsWithProvenance:
     """The MPC's time bounds at step k from the predecessors' plans current at t_i(k).
 
     Each track is taken as known at t_i(k) (:meth:`PredecessorTrack.known_at`); a stale one
     (``safe_state``) contributes its braking envelope beyond its last known position.
+    ``inherited``: (role, track) of the predecessors of a vanished predecessor (role
+    ``"leader"``, ``"lateral"`` or ``"opposite"``); each bound is the latest over its role.
     """
     road = params.road
     N = road.horizon_steps
@@ -254,6 +259,26 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
                         road.control_zone_m)
         opp_entry = float(t[0]) if np.isfinite(t[0]) else None
         opp_exit = float(t[1]) if np.isfinite(t[1]) else None
+        if u:
+            used.append(u)
+
+    def later(a: float | None, b: float) -> float | None:
+        return a if not np.isfinite(b) else (float(b) if a is None else max(a, float(b)))
+
+    for role, track in inherited:
+        if role == "leader":
+            t, v, u = times(track, positions, None)
+            in_road = positions <= road.exit_step
+            rear_t = np.where(in_road, np.fmax(rear_t, t), np.nan)
+            rear_v = np.where(in_road, np.fmin(rear_v, v), np.nan)
+        elif role == "lateral":
+            t, _, u = times(track, np.array([road.exit_step]), road.control_zone_m)
+            lat_exit = later(lat_exit, t[0])
+        else:
+            t, _, u = times(track, np.array([road.entry_step, road.exit_step]),
+                            road.control_zone_m)
+            opp_entry = later(opp_entry, t[0])
+            opp_exit = later(opp_exit, t[1])
         if u:
             used.append(u)
     return BoundsWithProvenance(
