@@ -59,3 +59,20 @@ def test_crash_at_k_is_validated():
     for bad in (-1, 1.5, True, "20"):
         with pytest.raises(ConfigError, match="crash_at_k"):
             AgentConfig("tcp/127.0.0.1:7447", "r1", spec, {}, crash_at_k=bad)
+
+
+def test_a_vanished_predecessors_own_predecessors_are_inherited():
+    from signalfree.common.messages import EventMessage
+
+    with InMemoryBus() as bus:
+        c = core(bus)
+        bus.publish(KEYS.assign("v02"), AssignMessage("v02", 3, "N", 2.0, None, "v01",
+                                                      None).encode())
+        bus.publish(KEYS.relay("v02"), plan("v01", 0, 0.0).encode())
+        bus.publish(KEYS.relay("v02"), EventMessage(
+            "vanished", "v01", 0.0, "coordinator",
+            {"inherit": {"v02": [["lateral", "v00"]], "v09": [["leader", "v07"]]}}).encode())
+        assert c.inherited == {"v00": "lateral"} and c.tracks["v01"].finished
+        bus.publish(KEYS.relay("v02"), plan("v00", 0, 0.0).encode())
+        assert len(c.tracks["v00"].plans) == 1 and not c.stats.dropped
+        assert not c.ready()  # v00's plan current at t = 2 s is not known yet

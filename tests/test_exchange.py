@@ -254,3 +254,19 @@ def test_queries_on_unknown_vids() -> None:
     assert not book.is_assigned("x") and "x" not in book and book.last_sim_time("x") is None
     with pytest.raises(ConfigError):
         ExchangeBook(roster_tol_s=-1.0)
+
+
+def test_a_vanished_cavs_dependents_inherit_its_predecessors() -> None:
+    """The chain of the exchange rule goes on through the vanished CAV (issue 11)."""
+    book = ExchangeBook()
+    book.announce(announce("a", "N", 0.0))
+    book.announce(announce("b", "S", 0.5))  # p = a
+    book.announce(announce("x", "N", 1.0))  # h = a, p = b
+    book.announce(announce("d", "E", 2.0))  # q = x (the last perpendicular), h = None
+    record(book, plan(book, "b", 0, t=0.5))
+    gone = book.vanished("x")
+    assert gone is not None and gone.targets == ("d",)
+    assert gone.event.detail["inherit"] == {"d": [["lateral", "a"], ["lateral", "b"]]}
+    assert gone.inherited == (("d", "a"), ("d", "b"))
+    assert "d" in book.dependents("a") and "d" in book.dependents("b")
+    assert record(book, plan(book, "b", 1, t=0.9)).targets == ("x", "d")
