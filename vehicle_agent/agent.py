@@ -280,7 +280,8 @@ class AgentCore:
             if self.realtime:
                 return True
             t = self.ctl.state.t_s
-            return all(self.tracks[v].ready_for(t) for v in self.predecessors_at(t) if v)
+            return all(self.tracks[v].ready_for(t)
+                       for v in (*self.predecessors_at(t), *self.inherited) if v)
 
     def predecessors_at(self, t_s: float) -> tuple[str | None, str | None, str | None]:
         """(h, q, p) in force at sim time ``t_s``: the assignment's, or the latest
