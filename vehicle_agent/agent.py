@@ -32,12 +32,15 @@ Use (in-process)::
 from __future__ import annotations
 
 import logging
+import math
 import os
+import sys
 import threading
 from collections import Counter
 from dataclasses import dataclass, field
 
 from signalfree.common.bus import Bus
+from signalfree.common.channel import ChannelBus, ChannelParams, subscribe_timed
 from signalfree.common.drop_tally import DEFAULT_INTERVAL_S, DropTally
 from signalfree.common.errors import MessageError
 from signalfree.common.keys import RunKeys
@@ -92,6 +95,10 @@ class AgentCore:
         self.entered = False  # the entry hold has been decided
         self.hold_s_applied = 0.0
         self._tally = DropTally(drop_interval_s)
+        self.stale: tuple[str, ...] = ()  # predecessors on their braking envelope (safe_state)
+        # predecessors inherited from a vanished one (its h, q, p): vid -> role for this CAV
+        self.inherited: dict[str, str] = {}
+        self.safe_state_steps = 0  # steps planned with at least one stale predecessor
 
     # -- bus --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -105,8 +112,8 @@ class AgentCore:
         vid = self.spec.vid
         self._handles.append(self.bus.subscribe(self.keys.assign(vid), self._on_assign,
                                                 self._on_oversized))
-        self._handles.append(self.bus.subscribe(self.keys.relay(vid), self._on_relay,
-                                                self._on_oversized))
+        self._handles.append(subscribe_timed(self.bus, self.keys.relay(vid), self._on_relay,
+                                             self._on_oversized))
         self._token = self.bus.liveliness_token(self.keys.alive(self.spec.vid))
 
     def announce(self) -> None:
@@ -175,30 +182,50 @@ class AgentCore:
                     self._accept(relayed)
             self.changed.notify_all()
 
-    def _on_relay(self, key: str, payload: bytes) -> None:
+    def _on_relay(self, key: str, payload: bytes, delay_s: float | None = 0.0) -> None:
+        """A relayed message; ``delay_s`` is its fate on the channel (``common/channel.py``):
+        it reaches this CAV ``delay_s`` after the sender's sim time, None: lost."""
         try:
             msg = decode_message(payload)
         except MessageError as exc:
             return self._drop(DropReason.UNDECODABLE, str(exc))
         with self.changed:
             if self.assign is None and isinstance(msg, (PlanMessage, EventMessage)):
-                self._early.append(msg)
+                self._early.append((msg, delay_s))
                 return
-            self._accept(msg)
+            self._accept((msg, delay_s))
             self.changed.notify_all()
 
-    def _accept(self, msg) -> None:
+    def _arrival_s(self, msg: PlanMessage, delay_s: float | None) -> float | None:
+        """When ``msg`` is known here [s sim]: None on a perfect link; in real time, on
+        receipt (-inf); in sim time, t + delay (inf: lost)."""
+        if delay_s == 0.0:
+            return None
+        if self.realtime:
+            return -math.inf
+        return math.inf if delay_s is None else msg.t + delay_s
+
+    def _accept(self, item) -> None:
         """Take one relayed message into the predecessor tracks (caller holds the lock)."""
+        msg, delay_s = item
         if isinstance(msg, PlanMessage):
             track = self.tracks.get(msg.vid)
             if track is None:
                 return self._drop(DropReason.UNEXPECTED_SENDER, f"plan from {msg.vid}")
-            if not track.add(msg):
+            arrival = self._arrival_s(msg, delay_s)
+            if not track.add(msg, arrival):
+                if self.realtime and arrival is None and track.add(msg, -math.inf):
+                    return None  # the plans between were lost on the way
                 return self._drop(DropReason.OUT_OF_ORDER, f"{msg.vid} k={msg.k}")
         elif isinstance(msg, EventMessage) and msg.event == EventName.VANISHED:
             track = self.tracks.get(msg.vid)
             if track is not None:
                 track.mark_vanished()
+                # the exchange rule's chain goes on through its own predecessors
+                for role, pred in msg.detail.get("inherit", {}).get(self.spec.vid, []):
+                    if pred not in self.tracks and role in ("leader", "lateral", "opposite"):
+                        self.tracks[pred] = PredecessorTrack(pred, self.p, hold_s=self.hold_s)
+                        self.inherited[pred] = role
                 log.warning("%s: predecessor %s vanished; treating it as stopped at its "
                             "last position for %.1f s", self.spec.vid, msg.vid, self.hold_s)
                 self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
@@ -214,7 +241,10 @@ class AgentCore:
         if self.entered:
             return True
         a = self.assign
-        t_entry = entry_hold(self._track(a.leader), self.spec.admit_s, self.spec.v0_mps, self.p,
+        leader = self._track(a.leader)
+        if leader is not None:  # the plans that have reached it (itself on a perfect link)
+            leader = leader.known_at(_LAST_FINITE_S)
+        t_entry = entry_hold(leader, self.spec.admit_s, self.spec.v0_mps, self.p,
                              margin_s=self.spec.entry_margin_s)
         if t_entry is None:
             if not self.realtime:
@@ -249,7 +279,8 @@ class AgentCore:
             if self.realtime:
                 return True
             t = self.ctl.state.t_s
-            return all(self.tracks[v].ready_for(t) for v in self.predecessors_at(t) if v)
+            return all(self.tracks[v].ready_for(t)
+                       for v in (*self.predecessors_at(t), *self.inherited) if v)
 
     def predecessors_at(self, t_s: float) -> tuple[str | None, str | None, str | None]:
         """(h, q, p) in force at sim time ``t_s``: the assignment's, or the latest
@@ -283,7 +314,10 @@ class AgentCore:
         with self.changed:
             h, q, o = self.predecessors_at(state.t_s)
             prov = build_bounds(state, self.p, leader=self._track(h), lateral=self._track(q),
-                                opposite=self._track(o), latest=self.realtime)
+                                opposite=self._track(o), latest=self.realtime,
+                                inherited=[(role, self.tracks[vid])
+                                           for vid, role in self.inherited.items()])
+        self._note_safe_state(prov.stale, state.t_s)
         step = self.ctl.step(prov.bounds)
         r = step.result
         msg = PlanMessage(**common, pred_t=tuple(map(float, r.pred_t_s)),
@@ -292,6 +326,24 @@ class AgentCore:
                           slack_s=r.slack_s)
         self.bus.publish(self.keys.plan(self.spec.vid), msg.encode())
         return msg
+
+
+    def _note_safe_state(self, stale: tuple[str, ...], t_s: float) -> None:
+        """Log and publish the changes of the safe state (``safe_state``): entered, recovered."""
+        if stale:
+            self.safe_state_steps += 1
+        if stale == self.stale:
+            return
+        was, self.stale = self.stale, stale
+        event = EventName.SAFE_STATE if stale else EventName.RECOVERED
+        log.warning("%s: %s at t=%.3f s (stale predecessors: %s)", self.spec.vid, event, t_s,
+                    ", ".join(stale) or "none")
+        self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
+            event, self.spec.vid, t_s, self.spec.vid,
+            {"stale": list(stale), "was": list(was)}).encode())
+
+
+_LAST_FINITE_S = sys.float_info.max  # "known by now": every plan that was not lost
 
 
 # -- the process --------------------------------------------------------------------------
@@ -308,8 +360,9 @@ def main(config: AgentConfig) -> int:
     keys = RunKeys(config.run_id)
     mpc = take_mpc(spec.vtype, params)
     with ZenohBus.open(client_config(config.endpoint, allow_remote=config.allow_remote,
-                                     security=config.security)) as bus:
+                                     security=config.security)) as zbus:
         realtime = config.realtime is not None
+        bus = channel_for(zbus, keys, spec.vid, config.network, realtime=config.realtime)
         core = AgentCore(bus, keys, spec, params, realtime=realtime, mpc=mpc)
 
         def wall_of(t_sim: float) -> float:
@@ -327,6 +380,11 @@ def main(config: AgentConfig) -> int:
         if realtime:  # appear on the road at the admission time, in real time
             time.sleep(max(0.0, wall_of(spec.admit_s) - time.time()))
         core.announce()
+        crash_at_s = config.crash_at_s
+        if crash_at_s is not None and crash_at_s < spec.admit_s:
+            log.warning("%s: fault at %.3f s skipped: it is admitted at %.3f s", spec.vid,
+                        crash_at_s, spec.admit_s)
+            crash_at_s = None
         try:
             while not core.done:
                 with core.changed:
@@ -341,14 +399,48 @@ def main(config: AgentConfig) -> int:
                 plan = core.advance()
                 if plan.k == config.crash_at_k:
                     _crash(spec.vid, plan.k)
+                if crash_at_s is not None and plan.t >= crash_at_s:
+                    if core.done:
+                        log.warning("%s: fault at %.3f s skipped: it has exited", spec.vid,
+                                    crash_at_s)
+                    else:
+                        _crash(spec.vid, plan.k)
         finally:
             core.stop()
+            bus.close()
     return 0
+
+
+def channel_for(bus: Bus, keys: RunKeys, vid: str, network: dict | ChannelParams | None, *,
+                realtime: float | None = None) -> Bus:
+    """The bus CAV ``vid`` receives through: ``bus`` itself on a perfect channel, else a
+    :class:`~signalfree.common.channel.ChannelBus` on its relayed plans (sim time when
+    ``realtime`` is None, else wall time at that speed-up). Close it (a no-op on ``bus``)."""
+    params = (network if isinstance(network, ChannelParams)
+              else ChannelParams.from_dict(network or {}))
+    if params.perfect:
+        return _Unclosed(bus)
+    relay = keys.relay(vid)
+    return ChannelBus(bus, params, receiver=vid, mode="sim" if realtime is None else "wall",
+                      applies=lambda key: key == relay, speedup=realtime or 1.0)
+
+
+class _Unclosed:
+    """``bus`` whose close() leaves it open (its owner closes it)."""
+
+    def __init__(self, bus: Bus) -> None:
+        self._bus = bus
+
+    def __getattr__(self, name: str):
+        return getattr(self._bus, name)
+
+    def close(self) -> None:
+        return None
 
 
 def _crash(vid: str, k: int) -> None:
     """Fault injection: die as a ``kill -9`` would, with no clean-up of any kind."""
     import signal
 
-    log.warning("%s: crash_at_k=%d reached: SIGKILL to itself", vid, k)
+    log.warning("%s: fault injected after its plan of k=%d: SIGKILL to itself", vid, k)
     os.kill(os.getpid(), signal.SIGKILL)

@@ -11,6 +11,8 @@ Use::
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 from signalfree.common.errors import ConfigError
@@ -51,8 +53,17 @@ class AgentConfig:
     # before the kill is up to Zenoh's transmit queue.
     crash_at_k: int | None = None
     security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
+    # The same as crash_at_k, at the first plan at or past its own sim time crash_at_s (a
+    # scenario's [[fault]]); a time after its exit is skipped with a warning.
+    crash_at_s: float | None = None
+    # the channel on the plans relayed to it (ChannelParams.to_dict()); None: a perfect one
+    network: dict | None = None
 
     def __post_init__(self) -> None:
         k = self.crash_at_k
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
             raise ConfigError(f"crash_at_k must be an integer >= 0 or None, got {k!r}")
+        s = self.crash_at_s
+        if s is not None and (isinstance(s, bool) or not isinstance(s, (int, float))
+                              or not math.isfinite(s) or s < 0):
+            raise ConfigError(f"crash_at_s must be a number >= 0 or None, got {s!r}")

@@ -41,6 +41,13 @@ above ``tolerances.relax_gap``), ``slack`` (a time bound violated by more than
 ``solver.slack_tol_s``), ``fallback`` (steps with a fallback status), ``no_plans`` (a CAV of
 the scenario that published nothing), ``not_in_scenario``, ``undecodable`` and
 ``duplicate_plans`` (skipped messages of the log), ``cost`` (a trip that cannot be priced).
+One more violation, with the log's assignments: ``order_mismatch`` (a CAV's plans carry
+another crossing order than the coordinator assigned it; the order rules are checked on the
+plans' orders, so together they hold for the coordinator's record).
+
+**Faults.** A CAV that stopped publishing (a killed process) is ``incomplete``, not a
+violation: its record is checked as far as it goes (a CAV inside the merging zone at its last
+record is taken to occupy it until then), and the travel time is over completed trips only.
 Nothing here raises on a broken log: a broken invariant is a finding.
 """
 
@@ -238,8 +245,13 @@ def _travel_time(trip: Trip, arrival_s: float | None, exit_step: int) -> TravelT
 def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
            scenario: Scenario | None = None, price: PricePoint | None = None,
            cost_model: CostModel | None = None, undecodable: int = 0,
-           duplicate_plans: int = 0) -> Assessment:
+           duplicate_plans: int = 0,
+           assigned_orders: Mapping[str, int] | None = None) -> Assessment:
     """Assess a run from each CAV's plan messages (see the module docstring).
+
+    ``assigned_orders``: vid -> the crossing order the coordinator assigned (the log's
+    assignments). A CAV whose plans carry another order is an ``order_mismatch`` violation,
+    so the order rules, checked on the plans' orders, hold for the coordinator's record.
 
     ``undecodable`` and ``duplicate_plans`` are counts of plan messages the caller skipped
     (a log reader's), reported as warnings. Raises :class:`ConfigError` only for a ``price``
@@ -256,7 +268,14 @@ def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
     trajectories = []
     for trip in trips.values():
         try:
-            trajectories.append(trip.trajectory())
+            trajectory = trip.trajectory()
+            assigned = None if assigned_orders is None else assigned_orders.get(trip.vid)
+            if assigned is not None and assigned != trajectory.order:
+                extra_v.append(Finding(
+                    "order_mismatch", trip.vid, None, None, None, math.nan,
+                    f"{trip.vid}: its plans carry order {trajectory.order}, the coordinator "
+                    f"assigned {assigned}"))
+            trajectories.append(trajectory)
         except ValueError as exc:
             extra_v.append(Finding("unchecked", trip.vid, None, None, None, math.nan,
                                    f"{trip.vid}: its record cannot be checked ({exc})"))
