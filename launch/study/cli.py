@@ -25,14 +25,24 @@ from pathlib import Path
 from typing import Any
 
 from signalfree.common.errors import ConfigError
-from signalfree.launch.analysis.prices import load_prices, price
 from signalfree.common.version import __version__
+from signalfree.launch.analysis.prices import load_prices, price
+from signalfree.launch.jsonsafe import json_safe
 from signalfree.launch.study.aggregate import run_stats
 from signalfree.launch.study.cache import RunStore
 from signalfree.launch.study.claims import claim_rows
-from signalfree.launch.study.design import (FLEETS, GRIDS, N_CAVS, PANELS, QUICK_GRIDS,
-                                            QUICK_N_CAVS, QUICK_SEEDS, RATE_VEH_H_LANE, SEEDS,
-                                            Setup)
+from signalfree.launch.study.design import (
+    FLEETS,
+    GRIDS,
+    N_CAVS,
+    PANELS,
+    QUICK_GRIDS,
+    QUICK_N_CAVS,
+    QUICK_SEEDS,
+    RATE_VEH_H_LANE,
+    SEEDS,
+    Setup,
+)
 from signalfree.launch.study.figures import plot_prices, plot_tradeoff
 from signalfree.launch.study.report import format_prices, format_tradeoff, write_report
 from signalfree.launch.study.sensitivity import sensitivity
@@ -121,16 +131,7 @@ def build_setup(args: argparse.Namespace) -> Setup:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    def clean(x: Any) -> Any:
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return [clean(v) for v in x]
-        return x
-
-    path.write_text(json.dumps(clean(data), indent=1, allow_nan=False) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(json_safe(data), indent=1, allow_nan=False) + "\n", encoding="utf-8")
 
 
 def command(args: argparse.Namespace) -> int:
