@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 
-from signalfree.common.access import Access, Role
+from signalfree.common.access import Access
 from signalfree.common.bus import InMemoryBus
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import AnnounceMessage, AssignMessage, PlanMessage
