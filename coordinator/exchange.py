@@ -408,17 +408,7 @@ class ExchangeBook:
             ReassignMessage(vid=vid, order=order, direction=d, t=t, leader=hh, lateral=qq,
                             opposite=pp, policy=self.policy.name)
             for t, (hh, qq, pp) in sched[1:])
-        self._n_assigned += 1
-        self._order[vid] = order
-        cav.assign = assign
-        cav.preds = preds
-        for x in self.sources(vid):
-            self._cavs[x].dependents.append(vid)
-        self._last[d] = vid
-        self._last_t, self._last_vid = cav.announce.t, vid
-        if cav.exited or cav.vanished:  # vanished while it waited for the roster
-            self._finish(vid)
-        return assign
+        return self._record(vid, order, assign, preds)
 
     def _assign(self, vid: str) -> AssignMessage:
         cav = self._cavs[vid]
@@ -428,15 +418,23 @@ class ExchangeBook:
                       key=lambda v: self._cavs[v].assign.order,  # type: ignore[union-attr]
                       default=None)
         preds = Predecessors(h=self._last.get(d), q=lateral, p=self._last.get(OPPOSITE[d]))
-        self._n_assigned += 1
-        self._order[vid] = self._n_assigned
-        assign = AssignMessage(vid=vid, order=self._n_assigned, direction=d, t=cav.announce.t,
+        order = self._n_assigned + 1
+        assign = AssignMessage(vid=vid, order=order, direction=d, t=cav.announce.t,
                                leader=preds.h, lateral=preds.q, opposite=preds.p)
+        return self._record(vid, order, assign, preds)
+
+    def _record(self, vid: str, order: int, assign: AssignMessage,
+                preds: Predecessors) -> AssignMessage:
+        """The bookkeeping of an assignment, whichever policy made it: the CAV's order and
+        predecessors, it as a dependent of every CAV it needs (``sources``), its lane's last."""
+        cav = self._cavs[vid]
+        self._n_assigned += 1
+        self._order[vid] = order
         cav.assign = assign
         cav.preds = preds
-        for x in preds:
+        for x in self.sources(vid):
             self._cavs[x].dependents.append(vid)
-        self._last[d] = vid
+        self._last[assign.direction] = vid
         self._last_t, self._last_vid = cav.announce.t, vid
         if cav.exited or cav.vanished:  # vanished while it waited for the roster
             self._finish(vid)

@@ -34,7 +34,7 @@ import os
 import sys
 import textwrap
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -71,12 +71,18 @@ class RunData:
     truncated: bool
     undecodable: int = 0  # plan payloads the reader skipped
     duplicates: int = 0  # repeated (vid, k) plans the reader skipped
+    _assessed: dict = field(default_factory=dict, compare=False, repr=False)  # period -> one
 
     def assessment(self, point: PricePoint | None = None) -> Assessment:
-        """The run's assessment (``launch/analysis/assessment.py``), costs at ``point``."""
-        return assess(self.plans, self.params, scenario=self.scenario,
-                      price=point or price(OCT_2022), undecodable=self.undecodable,
-                      duplicate_plans=self.duplicates)
+        """The run's assessment (``launch/analysis/assessment.py``), costs at ``point``; made
+        once per price period (the note, the figures and the summary all ask for it)."""
+        point = point or price(OCT_2022)
+        cached = self._assessed.get(point.period)
+        if cached is None or cached.price != point:
+            cached = assess(self.plans, self.params, scenario=self.scenario, price=point,
+                            undecodable=self.undecodable, duplicate_plans=self.duplicates)
+            self._assessed[point.period] = cached
+        return cached
 
     @property
     def incomplete(self) -> list[str]:
@@ -122,7 +128,9 @@ def read_run(path: str | os.PathLike[str]) -> RunData:
                        trips=dict(run.trips), scenario=run.scenario,
                        params=run.params or Params(), params_from_log=run.params is not None,
                        truncated=run.truncated, undecodable=run.undecodable,
-                       duplicates=run.duplicates)
+                       duplicates=run.duplicates,
+                       # the reader's own assessment (its trips are the ones above): not again
+                       _assessed={OCT_2022: run.assessment()})
 
 
 def positions_m(trip: Trip, params: Params) -> Any:

@@ -73,15 +73,11 @@ from signalfree.launch.analysis.cost import (
     trip_cost,
 )
 from signalfree.launch.analysis.prices import PricePoint
-from signalfree.launch.analysis.safety import UNITS, Finding, Verdict, check
+from signalfree.launch.analysis.safety import Finding, Verdict, check
 from signalfree.launch.analysis.trips import Trip, trips_from_plans
 from signalfree.launch.jsonsafe import json_safe
 
 FALLBACK_STATUSES = (PlanStatus.FALLBACK_TAIL, PlanStatus.FALLBACK_BRAKE)
-ASSESSMENT_UNITS = {"unchecked": "", "relax_gap": "", "slack": "s", "fallback": "steps",
-                    "no_plans": "", "not_in_scenario": "", "undecodable": "messages",
-                    "duplicate_plans": "messages", "cost": ""}
-UNITS.update(ASSESSMENT_UNITS)  # Finding.unit knows every kind
 
 
 @dataclass(frozen=True)

@@ -40,11 +40,15 @@ _AXIS = {"N": 0, "S": 0, "E": 1, "W": 1}  # N/S opposite, E/W opposite, N/S ⟂ 
 VIOLATION_KINDS = ("rear_end", "lateral", "order", "non_finite", "duplicate_order")
 WARNING_KINDS = ("speed_gap", "opposite_order", "speed_bounds", "exit_speed", "soc_bounds",
                  "time_step", "missing_steps", "incomplete")
-# The unit of each kind's margin (the assessment adds kinds of its own, with their units).
+# The unit of each kind's margin: the kinds above, then those the assessment finds in the
+# plans and the log (launch/analysis/assessment.py), so Finding.unit knows every kind.
 UNITS = {"rear_end": "s", "speed_gap": "s", "lateral": "s", "order": "s",
          "non_finite": "samples", "duplicate_order": "", "opposite_order": "s",
          "speed_bounds": "m/s", "exit_speed": "m/s", "soc_bounds": "", "time_step": "(relative)",
-         "missing_steps": "steps", "incomplete": "m"}
+         "missing_steps": "steps", "incomplete": "m",
+         "unchecked": "", "relax_gap": "", "slack": "s", "fallback": "steps", "no_plans": "",
+         "not_in_scenario": "", "undecodable": "messages", "duplicate_plans": "messages",
+         "cost": ""}
 
 
 def _frozen_array(values: Any, dtype: Any, name: str, vid: str) -> np.ndarray:
