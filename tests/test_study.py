@@ -76,7 +76,8 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
     assert "0.718" in text and "0.750" in text  # why the two gap claims cannot both hold
     sens = text[text.index("## Sensitivity"):].split("\n## ")[0]
     for needle in ("a_max_mps2 = 6.5", "t_delta_s = 0.5", "(base)", "Gap 12 s, 2021 Q4",
-                   "soc_terminal = 3000", "loss_coeff_per_w = 3.6e-06", "CV coefficients",
+                   "soc_terminal = 3000", "loss_coeff_per_w = 3.6e-06", "CV's coefficients",
+                       "idle_fuel_g_per_s = 0.3834 (HBEFA fit)", "fuel_g_per_kj = 0.08556",
                    "Charging efficiency", "regeneration limit"):
         assert needle in sens, needle
     assert "This report took" in text and "min of wall time" in text
@@ -97,6 +98,17 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
         ("bev.loss_coeff_per_w", 2.4e-6), ("bev.loss_coeff_per_w", 3e-6),
         ("bev.loss_coeff_per_w", 3.6e-6), ("bev.motor_power_min_w", -36e3),
         ("bev.motor_power_min_w", -30e3), ("bev.motor_power_min_w", -24e3)]
+    cv_rows = data["sensitivity"]["cv_rows"]
+    assert [(r["parameter"], r["value"]) for r in cv_rows] == [
+        ("cv.idle_fuel_g_per_s", 0.136), ("cv.idle_fuel_g_per_s", 0.17),
+        ("cv.idle_fuel_g_per_s", 0.204), ("cv.idle_fuel_g_per_s", 0.3834),
+        ("cv.fuel_g_per_kj", 0.05704), ("cv.fuel_g_per_kj", 0.0713),
+        ("cv.fuel_g_per_kj", 0.08556), ("cv.fuel_g_per_kj", 0.069)]
+    assert [r["fitted"] for r in cv_rows].count(True) == 2
+    # each setting really ran the CV with its own coefficient: a dearer line, a dearer CV
+    cost = {r["value"]: r["cv_cost_at_max_w1"]["2022-10"] for r in cv_rows}
+    assert cost[0.136] < cost[0.17] < cost[0.204] < cost[0.3834]
+    assert cost[0.05704] < cost[0.0713] < cost[0.08556]
     fastest = [r["fastest"]["shev"]["mean_control_zone_s"] for r in rows[:3]]
     assert fastest[0] > fastest[1] > fastest[2]  # a higher traction limit is faster
     assert "W1=" in first["out"]  # the 12 s search says which W1 it used

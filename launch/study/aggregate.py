@@ -58,10 +58,13 @@ def priceable(vtype: str, point: PricePoint) -> bool:
 def run_stats(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Safety and solver statistics over ``entries``."""
     kinds: dict[str, int] = {}
+    warning_kinds: dict[str, int] = {}
     statuses: dict[str, int] = {}
     for e in entries:
         for k, n in e["stats"]["violation_counts"].items():
             kinds[k] = kinds.get(k, 0) + n
+        for k, n in e["stats"]["warning_counts"].items():
+            warning_kinds[k] = warning_kinds.get(k, 0) + n
         for k, n in e["stats"]["status_counts"].items():
             statuses[k] = statuses.get(k, 0) + n
     unsafe = [e for e in entries if not e["stats"]["safety_ok"]]
@@ -75,6 +78,7 @@ def run_stats(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "violations": sum(e["stats"]["violations"] for e in entries),
         "violation_counts": dict(sorted(kinds.items())),
         "warnings": sum(e["stats"]["warnings"] for e in entries),
+        "warning_counts": dict(sorted(warning_kinds.items())),
         "max_relax_gap": max((e["stats"]["max_relax_gap"] for e in entries), default=0.0),
         "status_counts": dict(sorted(statuses.items())),
         "incomplete": sum(len(e["stats"].get("incomplete", [])) for e in entries),

@@ -24,6 +24,8 @@ from signalfree.common.version import __version__
 from signalfree.launch.study.aggregate import OUR_TIME, PAPER_TIME, needs, x_span
 from signalfree.launch.study.cache import RunStore
 from signalfree.launch.study.claims import GAP_TOLERANCE, MEASURE, MEASURE_LABEL, at, pct
+from signalfree.launch.hbefa import DEFAULT_CLASS as HBEFA_CLASS
+from signalfree.launch.hbefa import FITTED_FUEL_G_PER_KJ, FITTED_IDLE_FUEL_G_PER_S
 from signalfree.launch.study.sensitivity import CLAIMS as SENS_CLAIMS
 from signalfree.launch.study.design import (CLAIM_TIME_S, FLEET_LABELS, FLEETS, TARGET_TIME_S,
                                             Setup)
@@ -184,17 +186,20 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
     lines += ["", "## Safety", "",
               f"{stats['violations']} violation(s) over {stats['runs']} runs "
               f"({stats['unsafe_runs']} unsafe run(s); by kind: "
-              f"{stats['violation_counts'] or 'none'}); {stats['warnings']} warning(s); "
+              f"{stats['violation_counts'] or 'none'}); {stats['warnings']} warning(s) (by kind: "
+              f"{stats.get('warning_counts') or 'none'}); "
               f"max relaxation gap ζ·v − 1 over every plan {stats['max_relax_gap']:.2e}; "
               f"solver statuses {stats['status_counts']}; incomplete trips "
               f"{stats['incomplete']}."]
     if stats["unsafe"]:
         lines += [""] + [f"- {_md_escape(u)}" for u in stats["unsafe"][:20]]
     if sens is not None:
-        lines += ["", "## Sensitivity: a_max, t_δ, the sHEV's SOC term, the BEV's coefficients",
+        lines += ["", "## Sensitivity: a_max, t_δ, the sHEV's SOC term, the BEV's and the CV's "
+                  "coefficients",
                   ""]
         lines += _sensitivity(setup, sens)
-        lines += _coefficient_notes(setup, rows, prices)
+        lines += _cv_sensitivity(setup, sens)
+        lines += _coefficient_notes(setup, prices)
     lines += ["", "## Where we agree, where not, and why", ""] + _discussion(setup, trade, prices)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -263,22 +268,37 @@ def _sensitivity(setup: Setup, sens: Mapping[str, Any]) -> list[str]:
     return out
 
 
-def _coefficient_notes(setup: Setup, rows: Sequence[Mapping[str, Any]],
-                       prices: Mapping[str, Any]) -> list[str]:
-    """What the CV coefficients and the charging efficiency do, for the same trips."""
+def _cv_sensitivity(setup: Setup, sens: Mapping[str, Any]) -> list[str]:
+    """The CV's Willans line: ±20 % and the fit to HBEFA, judged by "the CV is dearest"."""
+    rows = sens.get("cv_rows") or []
+    if not rows:
+        return []
+    cv = setup.base.cv
+    out = ["", f"**The CV's coefficients.** The chosen line (α0 = {cv.idle_fuel_g_per_s:g} g/s, "
+           f"an idle rate of about 0.8 L/h; α1 = {cv.fuel_g_per_kj:g} g/kJ, docs/costs.md) "
+           f"against SUMO's HBEFA ({HBEFA_CLASS}) over the CV trips of the paper's traffic "
+           f"(`benchmarks/cv_fit.py`, a least-squares fit of trip fuel): α0 = "
+           f"{FITTED_IDLE_FUEL_G_PER_S:g} g/s, α1 = {FITTED_FUEL_G_PER_KJ:g} g/kJ. The marginal "
+           "cost of work agrees within a few per cent; HBEFA's intercept is higher, as it also "
+           "carries the engine's speed-dependent losses that an idle rate leaves out. Each "
+           "coefficient is run at ±20 % and at the fit (CV fleet over the same W1 grid and "
+           "seeds; the sHEV and BEV at the base); the claim is the CV is dearest at every "
+           "control-zone time both curves reach, both panels.", "",
+           "| Setting | CV fastest | CV dearest: comparisons | failures | smallest margin |",
+           "|---|---|---|---|---|"]
+    for r in rows:
+        tag = " (base)" if r["base"] else " (HBEFA fit)" if r["fitted"] else ""
+        d = r["cv_dearest"]
+        name = r["parameter"].split(".")[1]
+        out.append(f"| {name} = {r['value']:g}{tag} | {r['fastest'][PAPER_TIME]:.2f} / "
+                   f"{r['fastest'][OUR_TIME]:.2f} s | {d['comparisons']} | {d['failures']} | "
+                   f"{pct(d['min_margin'])} |")
+    return out
+
+
+def _coefficient_notes(setup: Setup, prices: Mapping[str, Any]) -> list[str]:
+    """What the charging efficiency does for the same trips, and the BEV's choices."""
     out = [""]
-    cv = rows[0].get("data", {}) if rows else {}
-    m = cv.get("min_margin")
-    if m is not None and math.isfinite(m):
-        holds = (1 + m) * 0.8 > 1
-        out.append(
-            f"- **CV coefficients** (α0 = {setup.base.cv.idle_fuel_g_per_s:g} g/s, α1 = "
-            f"{setup.base.cv.fuel_g_per_kj:g} g/kJ, a Willans line chosen in `docs/costs.md`, "
-            "not fitted to a named model): both −20 % scale every CV cost by 0.8 for the same "
-            "trips (either alone by less), so the claim that the CV is dearest "
-            + ("survives" if holds else "fails") + f" −20 %: its smallest margin {pct(m)} "
-            f"{'exceeds' if holds else 'is below'} the 25 % it needs. The trips themselves "
-            "would change a little, as the CV's objective weighs fuel against time.")
     g = prices["gaps"].get(OCT_2022)
     if g:
         eta = setup.cost_model.charging_efficiency

@@ -32,10 +32,12 @@ from signalfree.common.errors import SignalfreeError
 from signalfree.common.params import Params
 from signalfree.launch.study.tasks import RunTask
 
-CACHE_SCHEMA = 2  # layout of a run record (2: travel_time_s from arrival); another is recomputed
+CACHE_SCHEMA = 3  # layout of a run record (2: travel_time_s from arrival; 3: warning_counts);
+# a record of another layout is recomputed
 VEHICLE_FIELDS = ("vid", "vtype", "travel_time_s", "fuel_g", "elec_J", "soc_start", "soc_end",
                   "delay_s")  # every vehicle record has these (the cache checks them)
-STATS_FIELDS = ("safety_ok", "violations", "violation_counts", "warnings", "max_relax_gap",
+STATS_FIELDS = ("safety_ok", "violations", "violation_counts", "warnings", "warning_counts",
+                "max_relax_gap",
                 "status_counts", "steps", "cpu_s", "wall_s")  # and every run's statistics these
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "RAYON_NUM_THREADS")
@@ -58,6 +60,13 @@ def compute_run(task: RunTask) -> dict[str, Any]:
     stats.update(cpu_s=cpu_s, wall_s=wall_s)
     return {"cache_schema": CACHE_SCHEMA, "key": task.key, "task": task.identity(),
             "vehicles": vehicles, "stats": stats}
+
+
+def _counts(kinds) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for kind in kinds:
+        out[kind] = out.get(kind, 0) + 1
+    return dict(sorted(out.items()))
 
 
 def assess_run(scenario: Any, plans: Mapping[str, Any], params: Params
@@ -91,9 +100,7 @@ def assess_run(scenario: Any, plans: Mapping[str, Any], params: Params
             "soc_end": None if t.soc is None else float(t.soc[-1]),
             "delay_s": tt.entry_delay_s, "complete": bool(t.complete)})
     violations = a.verdict.violations
-    violation_counts: dict[str, int] = {}
-    for f in violations:
-        violation_counts[f.kind] = violation_counts.get(f.kind, 0) + 1
+    violation_counts = _counts(f.kind for f in violations)
     statuses = status_counts(a.trips)
     solve_ms = [ms for t in a.trips.values() for ms in t.solve_ms]
     stats = {
@@ -101,6 +108,7 @@ def assess_run(scenario: Any, plans: Mapping[str, Any], params: Params
         "violation_counts": violation_counts,
         "violation_messages": [f.message for f in violations[:10]],
         "warnings": len(a.verdict.warnings),
+        "warning_counts": _counts(f.kind for f in a.verdict.warnings),
         "max_relax_gap": max(t.max_relax_gap for t in a.trips.values()),
         "max_slack_s": max(t.max_slack_s for t in a.trips.values()),
         "status_counts": statuses, "incomplete": list(a.incomplete),

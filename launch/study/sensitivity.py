@@ -21,11 +21,12 @@ from __future__ import annotations
 
 from typing import Any
 
+from signalfree.launch.hbefa import FITTED_FUEL_G_PER_KJ, FITTED_IDLE_FUEL_G_PER_S
 from signalfree.launch.analysis.prices import OCT_2021, OCT_2022, Q4_2021
 from signalfree.launch.study.aggregate import (OUR_TIME, PAPER_TIME, point_summary, run_stats,
                                                x_span)
 from signalfree.launch.study.cache import RunStore
-from signalfree.launch.study.claims import MEASURE, gap_at_time
+from signalfree.launch.study.claims import MEASURE, cv_most_expensive, gap_at_time
 from signalfree.launch.study.design import CLAIM_TIME_S, TARGET_TIME_S, Setup
 from signalfree.launch.study.tasks import make_task
 
@@ -39,6 +40,13 @@ SETTINGS: dict[tuple[str, str], tuple[float, ...]] = {
     # regeneration limit
     ("bev", "loss_coeff_per_w"): (2.4e-6, 3.0e-6, 3.6e-6),
     ("bev", "motor_power_min_w"): (-36e3, -30e3, -24e3),
+}
+# the CV's Willans line (docs/costs.md): each coefficient ±20 %, and the line fitted to SUMO's
+# HBEFA Euro 6 petrol car (launch/hbefa.py); run with the CV fleet only, judged by the claim
+# that the CV is the dearest, against the sHEV and BEV at their base
+CV_SETTINGS: dict[tuple[str, str], tuple[float, ...]] = {
+    ("cv", "idle_fuel_g_per_s"): (0.136, 0.17, 0.204, FITTED_IDLE_FUEL_G_PER_S),
+    ("cv", "fuel_g_per_kj"): (0.05704, 0.0713, 0.08556, FITTED_FUEL_G_PER_KJ),
 }
 ONLY_FLEETS = {("weights", "soc_terminal"): ("shev",),  # the other fleet runs at the base
                ("bev", "loss_coeff_per_w"): ("bev",), ("bev", "motor_power_min_w"): ("bev",)}
@@ -108,5 +116,47 @@ def sensitivity(setup: Setup, store: RunStore) -> dict[str, Any]:
                                         for p in curves["shev"]]
                                   for per in (OCT_2022,) if per in curves["shev"][0]["cost"]},
             "shev_delta_soc": [p["mean_delta_soc"] for p in curves["shev"]]})
-    return {"rows": rows, "w1_grid": list(w1s), "seeds": list(seeds), "fleets": list(FLEETS),
-            "stats": run_stats(entries_all)}
+    cv_rows, cv_entries = _cv_rows(setup, store, w1s, seeds, periods)
+    return {"rows": rows, "cv_rows": cv_rows, "w1_grid": list(w1s), "seeds": list(seeds),
+            "fleets": list(FLEETS), "stats": run_stats(entries_all + cv_entries)}
+
+
+def _cv_rows(setup: Setup, store: RunStore, w1s, seeds, periods) -> tuple[list, list]:
+    """Each CV coefficient setting: the CV's fastest times and whether it stays the dearest
+    (``claims.cv_most_expensive`` on the trade-off, against the sHEV and BEV at the base)."""
+    variants = [(group, key, value, setup.base.replace(**{group: {key: value}}))
+                for (group, key), values in CV_SETTINGS.items() for value in values]
+    store.run([make_task("cv", s, setup.n, setup.rate, base, w)
+               for _, _, _, base in variants for w in w1s for s in seeds]
+              + [make_task(f, s, setup.n, setup.rate, setup.base, w)
+                 for f in FLEETS for w in w1s for s in seeds], desc="sensitivity (CV)")
+    store.check_failures()
+
+    def curve(fleet: str, base: Any) -> tuple[list[dict[str, Any]], list]:
+        points, entries = [], []
+        for w in w1s:
+            es = [store.entries[make_task(fleet, s, setup.n, setup.rate, base, w).key]
+                  for s in seeds]
+            entries += es
+            points.append(point_summary(fleet, w, es, setup, periods))
+        return points, entries
+
+    others = {f: curve(f, setup.base)[0] for f in FLEETS}
+    rows, entries_all = [], []
+    for group, key, value, base in variants:
+        cv_curve, entries = curve("cv", base)
+        entries_all += entries
+        trade = {"curves": {"cv": cv_curve, **others}, "panels": list(setup.panels)}
+        dearest = cv_most_expensive(trade, {"series": []})
+        rows.append({
+            "parameter": f"{group}.{key}", "value": value,
+            "base": value == getattr(getattr(setup.base, group), key),
+            "fitted": value in (FITTED_IDLE_FUEL_G_PER_S, FITTED_FUEL_G_PER_KJ),
+            "fastest": {t: x_span([(p[t], 0.0) for p in cv_curve])[0]
+                        for t in (PAPER_TIME, OUR_TIME)},
+            "cv_dearest": {k: dearest[k] for k in ("comparisons", "failures", "min_margin")},
+            # mean cost per CV [p] at the largest W1, per period
+            "cv_cost_at_max_w1": {per: c["plain"] for per, c in
+                                  max(cv_curve, key=lambda p: p["w1"])["cost"].items()},
+            "violations": sum(p["violations"] for p in cv_curve)})
+    return rows, entries_all
