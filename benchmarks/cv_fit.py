@@ -17,7 +17,6 @@ import argparse
 import json
 
 import numpy as np
-
 from signalfree.common.params import Params
 from signalfree.common.scenario import generate
 from signalfree.launch.hbefa import DEFAULT_CLASS, fit_willans, score_plans

@@ -32,7 +32,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
 from signalfree.common.errors import ConfigError, SignalfreeError
 from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params

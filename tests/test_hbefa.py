@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from signalfree.common.errors import ConfigError
 from signalfree.common.params import Params
 from signalfree.common.scenario import generate
