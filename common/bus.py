@@ -38,6 +38,8 @@ if TYPE_CHECKING:
     from signalfree.common.access import Access
 
 Handler = Callable[[str, bytes], None]  # (key, payload)
+SequencedHandler = Callable[[str, bytes, "int | None"], None]  # (key, payload, sequence)
+MissHandler = Callable[[str, int], None]  # (key, messages missed for good)
 KeyHandler = Callable[[str], None]  # (key)
 SizeHandler = Callable[[str, int], None]  # (key, payload size [bytes])
 
@@ -59,6 +61,13 @@ class Bus(Protocol):
 
     def subscribe(self, key_expr: str, handler: Handler,
                   on_oversized: SizeHandler | None = None) -> Handle: ...
+
+    def subscribe_sequenced(self, key_expr: str, handler: SequencedHandler,
+                            on_miss: MissHandler | None = None) -> Handle:
+        """As ``subscribe``, the handler also given each message's sequence number from its
+        publisher (0, 1, ... per publisher; None when the publisher numbers nothing), and
+        ``on_miss(key, n)`` told of messages lost for good (the recorder uses it)."""
+        ...
 
     def liveliness_token(self, key: str) -> Handle: ...
 
@@ -100,6 +109,19 @@ def size_guard(handler: Handler, on_oversized: SizeHandler | None, limit: int,
     return deliver
 
 
+class _Sequenced:
+    """A sequenced subscription's handler: told each message's sequence number too."""
+
+    def __init__(self, handler: SequencedHandler, limit: int, counter: Counter, lock) -> None:
+        self.handler, self.limit, self.counter, self.lock = handler, limit, counter, lock
+
+    def __call__(self, key: str, payload: bytes, sn: int) -> None:
+        if len(payload) <= self.limit:
+            return self.handler(key, payload, sn)
+        with self.lock:
+            self.counter[key] += 1
+
+
 class _Handle:
     def __init__(self, release: Callable[[], None]) -> None:
         self._release = release
@@ -114,7 +136,9 @@ class _Handle:
 class InMemoryBus:
     """A synchronous in-process bus: ``publish`` calls matching handlers before it returns.
 
-    Delivery order is publish order, which makes single-process runs deterministic. Re-entrant
+    Delivery order is publish order, which makes single-process runs deterministic. Nothing is
+    ever lost, and each key's messages are numbered 0, 1, ... (one publisher per key) for
+    :meth:`subscribe_sequenced`. Re-entrant
     publishing from a handler is allowed (delivered depth-first). A key's handlers are called
     in subscription order. Subscriptions to a literal key (no ``*``) are indexed by it, so a
     publish costs a dict look-up plus a regex match per wildcard subscription, whatever the
@@ -128,6 +152,7 @@ class InMemoryBus:
         self._tokens: dict[int, str] = {}
         self._watchers: dict[int, tuple[re.Pattern[str], KeyHandler, KeyHandler]] = {}
         self._next = 0
+        self._sequence: Counter[str] = Counter()  # key -> messages published on it
         self.closed = False
         self.access = access
         self.denied: Counter[tuple[str, str]] = Counter()  # (node, key) -> messages refused
@@ -157,13 +182,27 @@ class InMemoryBus:
             if exact:
                 targets.extend(exact.items())
                 targets.sort(key=lambda item: item[0])  # subscription order
+            sn = self._sequence[key]
+            self._sequence[key] = sn + 1
         for _, handler in targets:
-            handler(key, bytes(payload))
+            if isinstance(handler, _Sequenced):
+                handler(key, bytes(payload), sn)
+            else:
+                handler(key, bytes(payload))
 
     def subscribe(self, key_expr: str, handler: Handler,
                   on_oversized: SizeHandler | None = None) -> Handle:
         deliver = size_guard(handler, on_oversized, self.max_payload_bytes, self.oversized,
                              self._lock)
+        return self._add(key_expr, deliver)
+
+    def subscribe_sequenced(self, key_expr: str, handler: SequencedHandler,
+                            on_miss: MissHandler | None = None) -> Handle:
+        """Nothing is ever missed here, so ``on_miss`` is never called."""
+        return self._add(key_expr, _Sequenced(handler, self.max_payload_bytes, self.oversized,
+                                              self._lock))
+
+    def _add(self, key_expr: str, deliver) -> Handle:
         with self._lock:
             i = self._id()
             if "*" in key_expr:
@@ -256,6 +295,16 @@ class NodeBus:
                 on_oversized(key, size)
 
         return self._bus.subscribe(key_expr, deliver, too_big)
+
+    def subscribe_sequenced(self, key_expr: str, handler: SequencedHandler,
+                            on_miss: MissHandler | None = None) -> Handle:
+        access, name = self._access, self.name
+
+        def deliver(key: str, payload: bytes, sn: int | None) -> None:
+            if access.may_receive(name, key):
+                handler(key, payload, sn)
+
+        return self._bus.subscribe_sequenced(key_expr, deliver, on_miss)
 
     def liveliness_token(self, key: str) -> Handle:
         if not self._access.may_token(self.name, key):

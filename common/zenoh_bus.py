@@ -22,6 +22,23 @@ Semantics, beyond the protocol in ``bus.py``:
 
 - ``publish`` declares one publisher per key the first time it is used and keeps it: reliable,
   ``CongestionControl.BLOCK`` (a full queue blocks the sender; nothing is dropped).
+- **Recovery** (``Recovery``, on by default): every publisher is a
+  ``zenoh.ext.AdvancedPublisher`` that keeps its last ``cache_samples`` messages, numbers them
+  (sample-miss detection, a sporadic heartbeat every ``heartbeat_s`` while it publishes) and
+  announces itself (publisher detection); every subscriber is a
+  ``zenoh.ext.AdvancedSubscriber`` that asks each publisher it discovers for its cache
+  (history: a late joiner or a restarted node gets what is still cached) and re-asks for
+  what it missed (recovery on the heartbeats: a router that crashed and came back, a lost
+  sample). Delivery stays in publish order per publisher, without duplicates. What could not
+  be recovered is counted in ``missed`` (by key) and told to a subscriber's ``on_miss``.
+  :func:`recovery_for` sizes the cache from the road (at least ``HISTORY_S`` of sim time of
+  messages per publisher). At most ``max_publishers`` publishers are kept: the least recently
+  used one is undeclared (its cache goes with it), so hour-long runs stay bounded.
+  ``SIGNALFREE_ZENOH_RECOVERY=off`` in the environment (read when a bus opens) gives plain
+  publishers and subscribers instead: the benchmark baseline (``docs/run.md``, *Recovery*).
+- ``subscribe_sequenced`` hands the handler each message's sequence number from its
+  publisher too (0, 1, ... per publisher; None from a plain publisher): the recorder logs it,
+  so a log shows its own gaps.
 - Handlers run on Zenoh's threads. An exception in a handler is logged and swallowed so that
   one bad message cannot kill a subscription.
 - ``watch_liveliness`` reports tokens present at declaration time too (``history=True``), but
@@ -36,13 +53,17 @@ Semantics, beyond the protocol in ``bus.py``:
 from __future__ import annotations
 
 import logging
+import math
+import os
 import threading
+import time
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
-
-from collections import Counter
+import zenoh.ext as zext
 
 from signalfree.common.bus import (
     MAX_PAYLOAD_BYTES,
@@ -59,6 +80,50 @@ log = logging.getLogger(__name__)
 
 ROUTER_PORT_ATTEMPTS = 8  # free_port() can race with another process binding the same port
 LinkHandler = Callable[[str, str], None]  # (remote locator, remote Zenoh id)
+SequencedHandler = Callable[[str, bytes, "int | None"], None]  # (key, payload, sequence)
+MissHandler = Callable[[str, int], None]  # (key, messages missed for good)
+
+RECOVERY_ENV = "SIGNALFREE_ZENOH_RECOVERY"  # "off": plain publishers and subscribers
+HISTORY_S = 10.0  # [s sim] every publisher keeps at least this much of its messages
+# A key carries one CAV's plans (plan) or the plans of its predecessors relayed to it (relay:
+# lane leader, last perpendicular, last opposite, and what it inherits from a vanished one).
+RELAY_FAN_IN = 4
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """Zenoh's miss detection and recovery at the bus seam (the module docstring)."""
+
+    cache_samples: int = 400  # messages each publisher keeps for history and recovery
+    heartbeat_s: float = 0.5  # [s wall] sporadic heartbeat: the last sequence number, if new
+    max_publishers: int = 256  # publishers kept per bus; the least recently used one goes
+
+    def __post_init__(self) -> None:
+        for name in ("cache_samples", "max_publishers"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"Recovery.{name} must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.heartbeat_s, (int, float)) and math.isfinite(self.heartbeat_s)
+                and self.heartbeat_s > 0):
+            raise ConfigError(f"Recovery.heartbeat_s must be > 0, got {self.heartbeat_s!r}")
+
+
+def recovery_for(v_max_mps: float, ds_m: float, trip_steps: int) -> Recovery:
+    """Recovery whose caches hold at least ``HISTORY_S`` of sim time of every key's messages:
+    a CAV publishes at most one plan per grid step, at most ``v_max / Δs`` steps per second,
+    and a relay key carries up to ``RELAY_FAN_IN`` predecessors' plans; and at least a whole
+    trip (``trip_steps`` plans) per predecessor, so a live CAV's plans are never evicted."""
+    per_second = v_max_mps / ds_m  # [1/s sim] plans per second at the top speed
+    per_key = max(math.ceil(HISTORY_S * per_second), trip_steps)
+    return Recovery(cache_samples=RELAY_FAN_IN * per_key)
+
+
+def recovery_from_env(default: Recovery | None = None) -> Recovery | None:
+    """``default`` (the paper's road's :class:`Recovery` if None), or None when
+    ``SIGNALFREE_ZENOH_RECOVERY=off``."""
+    if os.environ.get(RECOVERY_ENV, "").strip().lower() in ("off", "0", "false", "no"):
+        return None
+    return default if default is not None else Recovery()
 
 
 class _Declared:
@@ -88,6 +153,20 @@ class _Declared:
         self.undeclare()
 
 
+class _WithListener:
+    """An advanced subscriber and its sample-miss listener, undeclared together."""
+
+    def __init__(self, sub: Any, listener: Any) -> None:
+        self._sub, self._listener = sub, listener
+
+    def undeclare(self) -> None:
+        for entity in (self._listener, self._sub):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as exc:
+                log.debug("undeclare: %s", exc)
+
+
 def _guarded(what: str, fn: Callable[..., None]) -> Callable[..., None]:
     def call(*args: Any) -> None:
         try:
@@ -100,24 +179,31 @@ def _guarded(what: str, fn: Callable[..., None]) -> Callable[..., None]:
 class ZenohBus:
     """A :class:`~signalfree.common.bus.Bus` on one Zenoh session, which it owns and closes."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, recovery: Recovery | None = None) -> None:
         self._session = session
+        self.recovery = recovery
         self._lock = threading.RLock()
-        self._publishers: dict[str, Any] = {}
+        self._publishers: OrderedDict[str, Any] = OrderedDict()  # least recently used first
         self._declared: set[_Declared] = set()
         self.closed = False
         self.max_payload_bytes = MAX_PAYLOAD_BYTES
         self.oversized: Counter[str] = Counter()  # key -> payloads above max_payload_bytes
+        self.missed: Counter[str] = Counter()  # key -> messages Zenoh could not recover
+        self.evicted = 0  # publishers undeclared to keep max_publishers
+        self._links: Any = None  # link listener, declared by connected_for_s
+        self._link_up_at: float | None = None  # [s monotonic] the latest link came up
 
     @classmethod
-    def open(cls, config: zenoh.Config) -> ZenohBus:
-        """Open a session on ``config`` (build it with ``zenoh_config``).
+    def open(cls, config: zenoh.Config, recovery: Recovery | None = None) -> ZenohBus:
+        """Open a session on ``config`` (build it with ``zenoh_config``), with ``recovery``
+        (default: :class:`Recovery`; none when ``SIGNALFREE_ZENOH_RECOVERY=off``).
 
         Raises ConfigError when Zenoh cannot open it (e.g. no router listens on the endpoint
         of a client config: that fails at once rather than retrying).
         """
+        recovery = recovery_from_env(recovery)
         try:
-            return cls(zenoh.open(config))
+            return cls(zenoh.open(config), recovery)
         except zenoh.ZError as exc:
             raise ConfigError(f"cannot open a Zenoh session: {exc}") from exc
 
@@ -134,14 +220,20 @@ class ZenohBus:
             pub = self._publishers.get(key)
             if pub is None:
                 try:
-                    pub = self._session.declare_publisher(
-                        key,
-                        congestion_control=zenoh.CongestionControl.BLOCK,
-                        reliability=zenoh.Reliability.RELIABLE,
-                    )
+                    pub = self._declare_publisher(key)
                 except zenoh.ZError as exc:  # e.g. a key that is not a valid key expression
                     raise SignalfreeError(f"cannot publish on {key!r}: {exc}") from exc
                 self._publishers[key] = pub
+                if self.recovery is not None and \
+                        len(self._publishers) > self.recovery.max_publishers:
+                    _, old = self._publishers.popitem(last=False)
+                    self.evicted += 1
+                    try:
+                        old.undeclare()
+                    except zenoh.ZError as exc:
+                        log.debug("undeclare publisher: %s", exc)
+            else:
+                self._publishers.move_to_end(key)
         # Outside the lock: BLOCK may wait for the queue, and other keys need not.
         try:
             pub.put(bytes(payload))
@@ -161,7 +253,48 @@ class ZenohBus:
         def on_sample(sample: zenoh.Sample) -> None:
             call(str(sample.key_expr), sample.payload.to_bytes())
 
-        return self._declare(lambda: self._session.declare_subscriber(key_expr, on_sample))
+        return self._declare(lambda: self._declare_subscriber(key_expr, on_sample))
+
+    def subscribe_sequenced(self, key_expr: str, handler: SequencedHandler,
+                            on_miss: MissHandler | None = None) -> Handle:
+        """As :meth:`subscribe`, the handler also given each message's sequence number from
+        its publisher (None from a plain one), and ``on_miss(key, n)`` told of ``n``
+        messages on ``key`` that Zenoh detected missing and could not recover. Oversized
+        payloads are counted in ``oversized`` and not delivered."""
+        sources: dict[str, str] = {}  # publisher id -> its key (a publisher has one key)
+        call = _guarded(f"subscriber {key_expr}", handler)
+        limit = self.max_payload_bytes
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            if len(payload) > limit:
+                with self._lock:
+                    self.oversized[key] += 1
+                return
+            info = sample.source_info
+            sn = None
+            if info is not None:
+                sn = info.source_sn
+                sources[str(info.source_id)] = key
+            call(key, payload, sn)
+
+        def on_missed(miss: Any) -> None:
+            key = sources.get(str(miss.source), key_expr)
+            with self._lock:
+                self.missed[key] += miss.nb
+            log.warning("%d message(s) on %s missed and not recoverable", miss.nb, key)
+            if on_miss is not None:
+                on_miss(key, miss.nb)
+
+        def make() -> Any:
+            sub = self._declare_subscriber(key_expr, on_sample)
+            if self.recovery is not None:
+                listener = sub.sample_miss_listener(_guarded("sample miss", on_missed))
+                return _WithListener(sub, listener)
+            return sub
+
+        return self._declare(make)
 
     def liveliness_token(self, key: str) -> Handle:
         return self._declare(lambda: self._session.liveliness().declare_token(key))
@@ -181,6 +314,31 @@ class ZenohBus:
         return self._declare(lambda: self._session.liveliness().declare_subscriber(
             key_expr, on_sample, history=True))
 
+    def connected_for_s(self) -> float | None:
+        """None when this session has no router now (a router crashed: its clients
+        reconnect by themselves); else how long [s wall] since its latest link came up
+        (``math.inf`` if none came up since the first call). The coordinator waits while a
+        link is new before it declares a CAV vanished: every remote liveliness token goes
+        when the router does, and comes back once the link does."""
+        with self._lock:
+            if self.closed:
+                return None
+            if self._links is None:
+                def on_event(event: Any) -> None:
+                    if event.kind == zenoh.SampleKind.PUT:
+                        self._link_up_at = time.monotonic()
+
+                try:
+                    self._links = self._session.info.declare_link_events_listener(
+                        on_event, history=False)
+                except zenoh.ZError as exc:
+                    log.debug("link events: %s", exc)
+                    return math.inf
+        if not list(self._session.info.routers_zid()):
+            return None
+        up = self._link_up_at
+        return math.inf if up is None else time.monotonic() - up
+
     def close(self) -> None:
         """Undeclare every publisher, subscriber and token, then close the session."""
         with self._lock:
@@ -192,6 +350,11 @@ class ZenohBus:
             self._publishers.clear()
         for handle in declared:
             handle.undeclare()
+        if self._links is not None:
+            try:
+                self._links.undeclare()
+            except zenoh.ZError as exc:
+                log.debug("undeclare link listener: %s", exc)
         for pub in publishers:
             try:
                 pub.undeclare()
@@ -206,6 +369,30 @@ class ZenohBus:
         self.close()
 
     # -- internals ---------------------------------------------------------------------
+    def _declare_publisher(self, key: str) -> Any:
+        qos = {"congestion_control": zenoh.CongestionControl.BLOCK,
+               "reliability": zenoh.Reliability.RELIABLE}
+        r = self.recovery
+        if r is None:
+            return self._session.declare_publisher(key, **qos)
+        return zext.declare_advanced_publisher(
+            self._session, key, **qos,
+            cache=zext.CacheConfig(max_samples=r.cache_samples),
+            sample_miss_detection=zext.MissDetectionConfig(
+                heartbeat=None, sporadic_heartbeat=r.heartbeat_s),
+            publisher_detection=True)
+
+    def _declare_subscriber(self, key_expr: str, on_sample: Callable[[Any], None]) -> Any:
+        r = self.recovery
+        if r is None:
+            return self._session.declare_subscriber(key_expr, on_sample)
+        return zext.declare_advanced_subscriber(
+            self._session, key_expr, on_sample,
+            history=zext.HistoryConfig(detect_late_publishers=True,
+                                       max_samples=r.cache_samples),
+            recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            subscriber_detection=True)
+
     def _declare(self, make: Callable[[], Any]) -> _Declared:
         with self._lock:
             if self.closed:

@@ -378,9 +378,29 @@ class Coordinator:
                 return
         self._vanish(vid)
 
+    def _link_settling(self) -> bool:
+        """Whether this node's own link to the router is down or newer than the grace: then
+        a token that went may be every token going with a crashed router, and coming back
+        with the link (``ZenohBus.connected_for_s``; a bus without it is never settling)."""
+        connected_for_s = getattr(self._bus, "connected_for_s", None)
+        if connected_for_s is None:
+            return False
+        up = connected_for_s()
+        return up is None or up < 2 * self._grace
+
     def _vanish(self, vid: str) -> None:
+        if self._grace > 0 and self._link_settling():
+            with self._lock:  # ask again after another grace period
+                if self._closed or vid in self._alive or vid not in self._timers:
+                    return
+                vanish = self._guard(self._vanish)
+                self._timers[vid] = self._timer(self._grace, lambda: vanish(vid))
+            return
         with self._lock:
             if self._closed:
+                return
+            if self._grace > 0 and vid in self._alive:  # back meanwhile
+                self._timers.pop(vid, None)
                 return
             self._timers.pop(vid, None)
             decision = self._book.vanished(vid)
@@ -528,13 +548,15 @@ class CoordinatorConfig:
 
 
 def _open_bus(endpoint: str, allow_remote: bool = False,
-              security: NodeSecurity | None = None) -> Bus:
+              security: NodeSecurity | None = None, road: RoadParams | None = None) -> Bus:
     # Imported here: the Zenoh bus is not needed (nor imported) by anything else in this module.
-    from signalfree.common.zenoh_bus import ZenohBus
+    from signalfree.common.zenoh_bus import ZenohBus, recovery_for
     from signalfree.common.zenoh_config import client_config
 
+    road = road or RoadParams()
     return ZenohBus.open(client_config(endpoint, allow_remote=allow_remote,
-                                       security=security))
+                                       security=security),
+                         recovery_for(road.v_max_mps, road.ds_m, road.exit_step + 1))
 
 
 def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> int:
@@ -545,7 +567,8 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
     logging.getLogger("signalfree").setLevel(level)
     stop = stop if stop is not None else threading.Event()
     with SignalStop(on_signal=None) as signals:
-        bus = _open_bus(config.endpoint, config.allow_remote, config.security)
+        road = None if config.road is None else RoadParams(**config.road)
+        bus = _open_bus(config.endpoint, config.allow_remote, config.security, road)
         try:
             with Coordinator(bus, config.run_id, config.roster,
                              vanish_grace_s=config.vanish_grace_s,

@@ -3,10 +3,11 @@
 A fault is ``{kind = "kill", target = "v03", at_s = 42.0}``: the CAV ``target`` dies as a
 ``kill -9`` would right after its first plan at or past its own sim time ``at_s``
 (``AgentConfig.crash_at_s`` in a multi-process run; in-process, the agent stops publishing and
-its liveliness token goes). Only CAVs can be targets here: killing the coordinator, recorder or
-router needs the launcher's supervision (issue 11, item 5), which this module does not provide;
-such a target is refused (exit 2) rather than ignored. ``restart`` is accepted for the format of
-issue 11 and must be false for a CAV (a dead CAV is not restarted).
+its liveliness token goes). ``target = "recorder"`` or ``"router"`` kills that node once the
+run's sim time (the latest plan time the launcher has seen) reaches ``at_s``; the launcher
+restarts it unless ``restart = false`` (``launch/restarts.py``; the default for nodes is true).
+The coordinator is not a target yet (refused, exit 2). ``restart`` must be false for a CAV (a
+dead CAV is not restarted).
 
 A fault at a time the target is not on the road (before its admission, after its exit) is
 skipped with a logged warning when it comes due, as the issue asks; a target that is not in
@@ -28,17 +29,24 @@ from signalfree.common.errors import ConfigError, UnknownKeyError
 
 FAULT_KINDS = ("kill",)
 NODE_TARGETS = ("coordinator", "recorder", "router")
+SUPPORTED_NODE_TARGETS = ("recorder", "router")  # launch/restarts.py
 _FAULT_KEYS = ("kind", "target", "at_s", "restart")
 
 
 @dataclass(frozen=True)
 class Fault:
     kind: str  # "kill"
-    target: str  # a vehicle id
-    at_s: float  # [s sim] the target's own sim time
+    target: str  # a vehicle id, or a node of SUPPORTED_NODE_TARGETS
+    at_s: float  # [s sim] the target's own sim time (a node: the run's)
+    restart: bool = False  # whether the launcher restarts the node (never a CAV)
+
+    @property
+    def on_node(self) -> bool:
+        return self.target in NODE_TARGETS
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "target": self.target, "at_s": self.at_s}
+        return {"kind": self.kind, "target": self.target, "at_s": self.at_s,
+                "restart": self.restart}
 
 
 def parse_faults(entries: Sequence[Mapping[str, Any]], vids: Sequence[str], *,
@@ -58,19 +66,22 @@ def parse_faults(entries: Sequence[Mapping[str, Any]], vids: Sequence[str], *,
         if kind not in FAULT_KINDS:
             raise ConfigError(f"{label}: kind must be one of {', '.join(FAULT_KINDS)}, "
                               f"got {kind!r}")
-        if target in NODE_TARGETS:
-            raise ConfigError(f"{label}: killing the {target} is not supported (no node "
-                              "supervision yet); targets are vehicle ids")
-        if not isinstance(target, str) or target not in known:
+        if target in NODE_TARGETS and target not in SUPPORTED_NODE_TARGETS:
+            raise ConfigError(f"{label}: killing the {target} is not supported yet; targets "
+                              f"are vehicle ids and {', '.join(SUPPORTED_NODE_TARGETS)}")
+        node = target in NODE_TARGETS
+        if not node and (not isinstance(target, str) or target not in known):
             raise ConfigError(f"{label}: target {target!r} is not a vehicle of the scenario")
         if isinstance(at_s, bool) or not isinstance(at_s, (int, float)) \
                 or not math.isfinite(at_s) or at_s < 0:
             raise ConfigError(f"{label}: at_s must be a number >= 0, got {at_s!r}")
-        restart = entry.get("restart", False)
-        if restart is not False:
+        restart = entry.get("restart", node)
+        if not isinstance(restart, bool):
+            raise ConfigError(f"{label}: restart must be true or false, got {restart!r}")
+        if restart and not node:
             raise ConfigError(f"{label}: restart must be false for a vehicle (a dead CAV is "
                               f"not restarted), got {restart!r}")
-        if any(f.target == target for f in out):
+        if any(f.target == target for f in out) and not node:
             raise ConfigError(f"{label}: {target} has two faults")
-        out.append(Fault(kind, target, float(at_s)))
+        out.append(Fault(kind, target, float(at_s), restart))
     return tuple(out)

@@ -57,8 +57,8 @@ from pathlib import Path
 from typing import Any
 
 from signalfree.common.errors import ConfigError, LogError
-from signalfree.common.keys import parse_key, split_topic
-from signalfree.common.messages import AssignMessage, EventMessage, PlanMessage
+from signalfree.common.keys import RunKeys, parse_key, split_topic
+from signalfree.common.messages import STATUS_EXIT, AssignMessage, EventMessage, PlanMessage
 from signalfree.common.params import Params, RoadParams
 from signalfree.common.scenario import Scenario
 from signalfree.common.vocabulary import EventName
@@ -145,6 +145,30 @@ class RunLog:
                             assigned_orders=self.assigned_orders or None)
             self._assessments[point.period] = cached
         return cached
+
+    def lacks(self) -> dict[str, int]:
+        """{topic: messages the log lacks}; {} when it is complete. Two sources: the gaps in
+        the publishers' sequence numbers the recorder logged (``LogReader.sequence_gaps``:
+        a message lost between two that were logged, on any topic), and each CAV's plans
+        after its last logged one when the log has neither its exit plan nor a
+        ``vanished`` event for it (a CAV of the scenario with no plan at all: its whole
+        trip). Lost messages of a topic after its last logged one, other than plans, are
+        not seen (``docs/logs.md``, *Completeness*)."""
+        out = dict(self.reader.sequence_gaps())
+        vanished = {e.vid for e in self.events if e.event == EventName.VANISHED}
+        last_k = self.road.exit_step
+        keys = None
+        for vid, plans in self.plans.items():
+            if vid in vanished or not plans or plans[-1].status == STATUS_EXIT:
+                continue
+            topic = self.plan_topics[vid]
+            out[topic] = out.get(topic, 0) + max(1, last_k - plans[-1].k)
+        for v in () if self.scenario is None else self.scenario.vehicles:
+            if v.vid not in self.plans and v.vid not in vanished:
+                if keys is None:
+                    keys = RunKeys(recorded_run_id(self.reader))
+                out[keys.plan(v.vid)] = last_k + 1
+        return dict(sorted(out.items()))
 
     def dropped_counts(self) -> dict[str, int]:
         """Messages the nodes dropped, by reason (their ``dropped`` events), plus the log's

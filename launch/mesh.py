@@ -34,6 +34,7 @@ Use::
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -94,9 +95,11 @@ def _index_of(key: str) -> int:
 class Mesh:
     """N open routers on loopback, router 0 the hub. Close it (or use ``with``)."""
 
-    def __init__(self, routers: list) -> None:
+    def __init__(self, routers: list, security=None) -> None:
         self.routers = routers  # common.zenoh_bus.RouterSession, router 0 first
         self.ready_s: float | None = None  # [s wall] from the first open to connected
+        self.security = security  # the run's materials (None: plain)
+        self.restarts = 0
 
     @property
     def hub(self):
@@ -109,6 +112,24 @@ class Mesh:
     def agent_endpoint(self, i: int) -> str:
         """The endpoint of the ``i``-th agent's router (:func:`agent_router`)."""
         return self.routers[agent_router(i, len(self.routers))].endpoint
+
+    def restart(self, i: int, *, reopen: bool = True) -> float:
+        """Router ``i`` crashes: its session closes under every client and router linked to
+        it; with ``reopen``, a new router opens on the same endpoint (router 0 listening as
+        before, a spoke linked to the hub again). The others reconnect by themselves
+        (``common/zenoh_config``: clients and links retry). Returns the wall time it was
+        down [s]. ``launch/restarts.py`` drives it."""
+        from signalfree.common.zenoh_bus import open_router
+
+        old = self.routers[i]
+        t0 = time.perf_counter()
+        old.close()
+        if not reopen:
+            return math.inf
+        connect = [] if i == 0 else [self.hub.endpoint]
+        self.routers[i] = open_router(old.port, connect=connect, security=self.security)
+        self.restarts += 1
+        return time.perf_counter() - t0
 
     def close(self) -> None:
         for router in reversed(self.routers):  # the spokes first: the hub sees them go
@@ -137,7 +158,7 @@ def open_mesh(n_routers: int, run_id: str, *, timeout_s: float = MESH_TIMEOUT_S,
     if not timeout_s > 0:
         raise ConfigError(f"mesh timeout must be > 0 s, got {timeout_s!r}")
     t0 = time.perf_counter()
-    mesh = Mesh([])
+    mesh = Mesh([], security)
     try:
         mesh.routers.append(open_router(security=security))
         hub = [mesh.hub.endpoint] if link else []

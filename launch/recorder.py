@@ -22,6 +22,19 @@ A payload that does not decode (or has no usable ``t``) is still recorded, raw, 
 ``publish_time = log_time``; in mode ``"sim"`` its log time is the latest sim time recorded
 so far, so it sits where it arrived. It is counted in ``undecodable``.
 
+Each message is logged with its publisher's sequence number + 1 in the MCAP ``sequence``
+field (``Bus.subscribe_sequenced``; 0 when the publisher numbers nothing), so the log shows
+its own gaps (``recording.LogReader.sequence_gaps``). Messages Zenoh could not recover are
+counted in ``missed`` (by key).
+
+**Restart** (``RecorderConfig.resume``): a recorder started on an existing log continues it
+as a new part of the same split set (same run id; ``LogSetWriter(resume=True)``), and its
+subscriber's history asks every live publisher for its cache (``common/zenoh_bus.py``,
+*Recovery*), so what the killed recorder had not flushed is written again if still cached;
+what the parts on disk already hold (by topic and sequence) is skipped, and the CAVs whose
+end they record count as ended. ``ended``: CAVs known to have ended before this recorder
+started (the launcher's view), whose end it does not wait for.
+
 Readiness: the recorder declares its liveliness token ``RunKeys.recorder_alive()`` only after
 its subscriber, so whoever sees the token knows that every later message will be recorded.
 
@@ -110,7 +123,9 @@ class Recorder:
     """
 
     def __init__(self, bus: Bus, keys: RunKeys, writer: LogWriter | LogSetWriter, *,
-                 mode: str = "sim", wall_clock_ns: Callable[[], int] = time.time_ns) -> None:
+                 mode: str = "sim", wall_clock_ns: Callable[[], int] = time.time_ns,
+                 on_disk: frozenset[tuple[str, int]] = frozenset(),
+                 ended: frozenset[str] = frozenset()) -> None:
         if mode not in MODES:
             raise ConfigError(f"recorder mode must be one of {MODES}, got {mode!r}")
         self._bus = bus
@@ -122,6 +137,10 @@ class Recorder:
         self._counts: dict[str, int] = {}
         self._exited: set[str] = set()
         self._vanished: set[str] = set()
+        self._ended_before = set(ended)  # CAVs whose end an earlier recorder saw
+        self._on_disk = on_disk  # (topic, sequence) an earlier part already holds
+        self.skipped_on_disk = 0  # history replays of messages already in the log
+        self._missed: dict[str, int] = {}  # key -> messages Zenoh could not recover
         self._last_sim_ns = 0
         self._interrupted = False
         self._recording = False
@@ -136,7 +155,8 @@ class Recorder:
             if self._recording:
                 return
             self._recording = True
-        self._sub = self._bus.subscribe(self.keys.everything(), self._on_message)
+        self._sub = self._bus.subscribe_sequenced(self.keys.everything(), self._on_message,
+                                                  self._on_miss)
         self._token = self._bus.liveliness_token(self.keys.recorder_alive())
 
     def stop(self) -> None:
@@ -157,7 +177,16 @@ class Recorder:
         self.stop()
 
     # -- the handler -------------------------------------------------------------------
-    def _on_message(self, key: str, payload: bytes) -> None:
+    def _on_miss(self, key: str, n: int) -> None:
+        with self._cond:
+            self._missed[key] = self._missed.get(key, 0) + n
+
+    def _on_message(self, key: str, payload: bytes, sn: int | None = None) -> None:
+        sequence = 0 if sn is None else sn + 1
+        if sequence and (key, sequence) in self._on_disk:
+            with self._cond:
+                self.skipped_on_disk += 1
+            return
         wall = self._wall_ns()
         kind, t_ns, exit_vid, vanished_vid = UNDECODABLE, None, None, None
         stamp = self._relay_stamp(key, payload)
@@ -190,7 +219,8 @@ class Recorder:
                 publish_ns = t_ns
                 log_ns = t_ns if self.mode == "sim" else wall
                 self._last_sim_ns = max(self._last_sim_ns, t_ns)
-            self._writer.write(key, payload, publish_time_ns=publish_ns, log_time_ns=log_ns)
+            self._writer.write(key, payload, publish_time_ns=publish_ns, log_time_ns=log_ns,
+                               sequence=sequence)
             self._counts[kind] = self._counts.get(kind, 0) + 1
             if exit_vid is not None:
                 self._exited.add(exit_vid)
@@ -227,6 +257,12 @@ class Recorder:
             return sum(self._counts.values())
 
     @property
+    def missed(self) -> dict[str, int]:
+        """{key: messages Zenoh detected missing and could not recover}."""
+        with self._cond:
+            return dict(self._missed)
+
+    @property
     def undecodable(self) -> int:
         with self._cond:
             return self._counts.get(UNDECODABLE, 0)
@@ -248,9 +284,9 @@ class Recorder:
 
     @property
     def ends(self) -> int:
-        """CAVs that are done, either way: exited or vanished."""
+        """CAVs that are done, either way: exited or vanished (or ended before a restart)."""
         with self._cond:
-            return len(self._exited | self._vanished)
+            return len(self._exited | self._vanished | self._ended_before)
 
     def wait_for_exits(self, n: int, timeout_s: float | None = None) -> bool:
         """Block until ``n`` distinct CAVs' exit plans are written. False on timeout or
@@ -324,9 +360,14 @@ class RecorderConfig:
     max_log_duration_s: float | None = None  # [s of log time] split the log (LogSetWriter)
     max_log_size_mb: float | None = None  # [MB = 10^6 bytes] split the log
     security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
+    # a restarted recorder: continue the log at ``out`` in a new part (module docstring);
+    # ``ended``: CAVs whose end was seen before it started (it does not wait for them)
+    resume: bool = False
+    ended: frozenset[str] = frozenset()
 
     def __post_init__(self) -> None:
         check_endpoint(self.endpoint, allow_remote=self.allow_remote)
+        object.__setattr__(self, "ended", frozenset(self.ended))
         check_id("run id", self.run_id)
         object.__setattr__(self, "out", Path(self.out))
         if self.mode not in MODES:
@@ -374,23 +415,50 @@ def split_limits(args: argparse.Namespace) -> dict[str, float | None]:
     return out
 
 
+def _on_disk(out: Path, keys: RunKeys) -> tuple[frozenset[tuple[str, int]], frozenset[str]]:
+    """What the parts of the log at ``out`` already hold: every (topic, sequence), and the
+    CAVs whose end is there (their exit plan on their own key, or the coordinator's
+    ``vanished`` event). Nothing when there is no log yet."""
+    from signalfree.launch.recording import LogReader
+
+    if not out.exists():
+        return frozenset(), frozenset()
+    held, ended = set(), set()
+    with LogReader(out) as reader:
+        for rec in reader.messages():
+            if rec.sequence > 0:
+                held.add((rec.topic, rec.sequence))
+            if rec.topic == keys.event() or rec.topic.endswith("/plan"):
+                msg, _ = decode_payload(rec.payload)
+                if (isinstance(msg, PlanMessage) and msg.status == STATUS_EXIT
+                        and rec.topic == keys.plan(msg.vid)):
+                    ended.add(msg.vid)
+                elif (isinstance(msg, EventMessage) and msg.event == EventName.VANISHED
+                        and msg.source == COORDINATOR):
+                    ended.add(msg.vid)
+    return frozenset(held), frozenset(ended)
+
+
 def main(config: RecorderConfig) -> int:
     """Record one run. 0: stopped by a signal or every expected exit recorded; 1: timed out
     waiting for the expected exits (the log is still closed cleanly)."""
     keys = RunKeys(config.run_id)
     bus_config = client_config(config.endpoint, allow_remote=config.allow_remote,
                                security=config.security)
+    on_disk, ended = (_on_disk(config.out, keys) if config.resume
+                      else (frozenset(), frozenset()))
     # The bus first: no router, no log file. Leaving the blocks closes the log before the bus.
     with ZenohBus.open(bus_config) as bus, \
             LogSetWriter(config.out, run_id=config.run_id,
                          max_duration_s=config.max_log_duration_s,
                          max_bytes=_mb_bytes(config.max_log_size_mb),
                          flush_interval_s=config.flush_interval_s,
-                         overwrite=config.overwrite) as writer:
+                         overwrite=config.overwrite, resume=config.resume) as writer:
         writer.add_metadata(META_RECORDING, {"run_id": config.run_id, "mode": config.mode})
         writer.add_metadata(META_SCENARIO, dict(config.scenario))
         writer.add_metadata(META_PARAMS, dict(config.params))
-        recorder = Recorder(bus, keys, writer, mode=config.mode)
+        recorder = Recorder(bus, keys, writer, mode=config.mode, on_disk=on_disk,
+                            ended=ended | config.ended)
         with SignalStop(recorder.interrupt) as signals, recorder:
             print(f"recorder ready run={config.run_id} out={config.out}", flush=True)
             if config.expected_exits is None:
@@ -408,7 +476,8 @@ def main(config: RecorderConfig) -> int:
            else "all exits recorded" if not vanished
            else f"all exits recorded, {vanished} CAV(s) vanished")
     print(f"recorder done ({why}): {recorder.total} message(s) {counts}, "
-          f"{recorder.exits} exit(s), {recorder.undecodable} undecodable -> {where}",
+          f"{recorder.exits} exit(s), {recorder.undecodable} undecodable, "
+          f"{recorder.skipped_on_disk} already on disk, missed {recorder.missed} -> {where}",
           flush=True)
     if config.expected_exits is not None and not done and signals.received is None:
         return 1

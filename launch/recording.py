@@ -109,6 +109,9 @@ class RecordedMessage:
     payload: bytes
     publish_time_ns: int  # the sender's sim-time stamp
     log_time_ns: int  # sim time (mode "sim") or receipt wall time (mode "wall")
+    # the publisher's sequence number + 1 (0: none recorded): gaps on a topic are messages
+    # the log lacks (LogReader.sequence_gaps)
+    sequence: int = 0
 
 
 @dataclass(frozen=True)
@@ -235,8 +238,10 @@ class LogWriter:
             self._writer.add_metadata(name, data)
             self._flush_locked()
 
-    def write(self, topic: str, payload: bytes, publish_time_ns: int, log_time_ns: int) -> None:
-        """Append one message on channel ``topic`` (created on first use)."""
+    def write(self, topic: str, payload: bytes, publish_time_ns: int, log_time_ns: int,
+              sequence: int = 0) -> None:
+        """Append one message on channel ``topic`` (created on first use). ``sequence``: the
+        MCAP message's sequence field (the recorder's: the publisher's number + 1)."""
         if not isinstance(topic, str) or not topic:
             raise LogError(f"topic must be a non-empty string, got {topic!r}")
         _check_time("publish_time_ns", publish_time_ns)
@@ -248,7 +253,7 @@ class LogWriter:
                 channel = self._writer.register_channel(topic, MESSAGE_ENCODING, 0)
                 self._channels[topic] = channel
             self._writer.add_message(channel, log_time=log_time_ns, data=bytes(payload),
-                                     publish_time=publish_time_ns)
+                                     publish_time=publish_time_ns, sequence=sequence)
             self.messages_written += 1
             now = self._clock()
             if self._pending_since is None:
@@ -420,7 +425,8 @@ def _scan(f: io.BufferedReader, size: int) -> _Scan:
         if topic is None:
             orphans += 1
             continue
-        messages.append(RecordedMessage(topic, bytes(msg.data), msg.publish_time, msg.log_time))
+        messages.append(RecordedMessage(topic, bytes(msg.data), msg.publish_time, msg.log_time,
+                                        msg.sequence))
     return _Scan(metadata, messages, chunks, corrupt, orphans, pos, footer)
 
 
@@ -564,7 +570,7 @@ class LogFileReader:
             for _, channel, msg in self._reader.iter_messages(
                     topics=None if wanted is None else sorted(wanted), log_time_order=True):
                 yield RecordedMessage(channel.topic, bytes(msg.data), msg.publish_time,
-                                      msg.log_time)
+                                      msg.log_time, msg.sequence)
         except (McapError, struct.error, ValueError) as exc:
             raise LogError(f"{self.path}: corrupt chunk: {exc}") from exc
 
@@ -751,13 +757,14 @@ class LogSetWriter:
             self._writer.add_metadata(name, data)
             self._sticky.append((name, data))
 
-    def write(self, topic: str, payload: bytes, publish_time_ns: int, log_time_ns: int) -> None:
+    def write(self, topic: str, payload: bytes, publish_time_ns: int, log_time_ns: int,
+              sequence: int = 0) -> None:
         with self._lock:
             _check_time("log_time_ns", log_time_ns)
             if self._full(log_time_ns) and self._count:
                 self._close_part(next_part=True)
                 self._open(self._index + 1, overwrite=False)
-            self._writer.write(topic, payload, publish_time_ns, log_time_ns)
+            self._writer.write(topic, payload, publish_time_ns, log_time_ns, sequence)
             self._count += 1
             self.messages_written += 1
             self._first = log_time_ns if self._first is None else min(self._first, log_time_ns)
@@ -998,6 +1005,23 @@ class LogReader:
         yield from heapq.merge(*(f.iter_topics(wanted) for f in self._files),
                                key=lambda rec: rec.log_time_ns)
 
+    def sequence_gaps(self) -> dict[str, int]:
+        """{topic: messages the log lacks} from the publishers' sequence numbers the
+        recorder logged (``RecordedMessage.sequence``): on each topic with numbers, those
+        below its highest that are absent. A topic's messages after its last recorded one
+        are not seen here. A key published by two processes in turn (a restarted node)
+        restarts its numbers: counted over their union, which may hide a gap."""
+        seen: dict[str, set[int]] = {}
+        for rec in self.messages():
+            if rec.sequence > 0:
+                seen.setdefault(rec.topic, set()).add(rec.sequence)
+        return {topic: max(s) - len(s) for topic, s in seen.items() if max(s) > len(s)}
+
+    def sequences(self) -> set[tuple[str, int]]:
+        """Every (topic, sequence) the log holds (sequence > 0): what a restarted recorder
+        need not write again."""
+        return {(rec.topic, rec.sequence) for rec in self.messages() if rec.sequence > 0}
+
     def schema_version(self) -> int | None:
         """The newest message schema a part was written with (None if none recorded)."""
         versions = [v for v in (f.schema_version() for f in self._files) if v is not None]
@@ -1081,7 +1105,8 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
                 for name, data in records:
                     writer.add_metadata(name, data)
                 for rec in reader.messages():
-                    writer.write(rec.topic, rec.payload, rec.publish_time_ns, rec.log_time_ns)
+                    writer.write(rec.topic, rec.payload, rec.publish_time_ns, rec.log_time_ns,
+                                 rec.sequence)
                     count += 1
                 n_topics = len(reader.topics())
                 writer.add_metadata(META_RECOVERED, {

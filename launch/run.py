@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from signalfree.launch.mesh import MESH_TIMEOUT_S
+from signalfree.launch.restarts import NodeFaults, RecorderSupervisor
 from signalfree.launch.supervisor import DEFAULT_LEAD_S, AgentSupervisor
 
 log = logging.getLogger(__name__)
@@ -320,6 +321,8 @@ class _Watch:
         self.alive: set[str] = set()
         self.plans = 0
         self.exits = 0  # exit plans seen
+        self.exited: set[str] = set()  # CAVs whose exit plan was seen
+        self.t_max = 0.0  # [s sim] the run's sim time: the latest plan time seen
         self.on_stamp = None  # called with each plan's PlanStamp, outside the lock
         self.measure_relay = measure_relay
         self.seen_at: dict[tuple[str, int], float] = {}  # (vid, k) -> wall time a plan arrived
@@ -350,8 +353,11 @@ class _Watch:
             self.plans += 1
             if self.measure_relay:
                 self.seen_at[(stamp.vid, stamp.k)] = time.perf_counter()
+            if isinstance(stamp.t, (int, float)) and math.isfinite(stamp.t):
+                self.t_max = max(self.t_max, stamp.t)
             if stamp.status == STATUS_EXIT:
                 self.exits += 1
+                self.exited.add(stamp.vid)
             self.cond.notify_all()
 
     def relay(self, key: str, payload: bytes) -> None:
@@ -415,6 +421,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
     watch = _Watch(measure_relay=config.measure_relay)
     progress = None
     supervisor = None
+    recorders = node_faults = None
     code = 0
     import tempfile
 
@@ -449,11 +456,11 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 max_log_duration_s=config.max_log_duration_s,
                 max_log_size_mb=config.max_log_size_mb,
                 security=security(RECORDER))
-            procs["recorder"] = ctx.Process(target=_recorder_target, args=(rec_cfg,),
-                                            name="recorder")
-            procs["recorder"].start()
-            if not watch.wait(lambda: keys.recorder_alive() in watch.alive, 30.0):
+            recorders = RecorderSupervisor(ctx, _recorder_target, rec_cfg, watch,
+                                           keys.recorder_alive())
+            if not recorders.start():
                 raise SignalfreeError("the recorder did not become ready")
+            node_faults = NodeFaults(config.faults, watch, recorders, mesh)
             # the coordinator first: agents start over the run and announce once it is up
             roster = None if config.realtime else tuple(sc.roster())
             coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
@@ -468,7 +475,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
             params_dict = params.to_dict()
             network = (None if config.network is None or config.network.perfect
                        else config.network.to_dict())
-            crash_at_s = {f.target: f.at_s for f in config.faults if f.kind == "kill"}
+            crash_at_s = {f.target: f.at_s for f in config.faults
+                          if f.kind == "kill" and not f.on_node}
 
             def start_agent(vid: str):
                 cfg = AgentConfig(agent_endpoints[vid], config.run_id, AgentSpec.of(sc, vid),
@@ -498,7 +506,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
             if config.kill_recorder_at_plans is not None:
                 killer = _in_thread(lambda: stats.__setitem__(
                     "killed_recorder", _kill_recorder_once_logged(
-                        watch, procs["recorder"], config.out, n,
+                        watch, recorders.process, config.out, n,
                         config.kill_recorder_at_plans, config.timeout_s)))
             hung = _supervise_agents(supervisor, watch, progress, config.timeout_s,
                                      config.observer)
@@ -513,14 +521,21 @@ def main(config: RunConfig) -> tuple[dict, int]:
             stats["agent_exitcodes"] = failed
             # the recorder stops by itself once every CAV's end is recorded: its exit plan, or
             # the coordinator's "vanished" event; the wait is only a safety net
-            if config.kill_recorder_at_plans is None:
-                procs["recorder"].join(0.0 if hung else RECORDER_END_TIMEOUT_S)
-                stats["recorder_terminated"] = procs["recorder"].is_alive()
-                if procs["recorder"].is_alive():
-                    log.error("the recorder had not recorded every CAV's end; stopping it")
-                    procs["recorder"].terminate()
-                    procs["recorder"].join(10.0)
+            node_faults.stop()
+            ended = recorders.finish(0.0 if hung else RECORDER_END_TIMEOUT_S)
+            stats["recorder_terminated"] = not ended
+            if not ended:
+                log.error("the recorder had not recorded every CAV's end; stopping it")
+                recorders.process.terminate()
+                recorders.process.join(10.0)
+            procs["recorder"] = recorders.process
         finally:
+            if recorders is not None:
+                recorders.stop_restarting()
+                procs["recorder"] = recorders.process
+            if node_faults is not None:
+                stats["node_faults"] = node_faults.kills
+                node_faults.stop()
             if progress is not None:
                 progress.close()
             if supervisor is not None:  # agents still running after an error or the timeout
@@ -541,12 +556,18 @@ def main(config: RunConfig) -> tuple[dict, int]:
     summary["run"] = {"run_id": config.run_id, "mode": mode, "log": str(config.out),
                       "wall_s": stats["wall_s"], "agent_exitcodes": stats.get("agent_exitcodes"),
                       "agent_processes": stats.get("agents"),
-                      "secure": stats["secure"]}
+                      "secure": stats["secure"],
+                      "recorder": None if recorders is None else recorders.report(),
+                      "router_restarts": mesh.restarts,
+                      "node_faults": stats.get("node_faults", [])}
     summary["_stats"] = stats
+    vehicle_faults = config.kill_after or any(not f.on_node for f in config.faults)
     if code == 0:
         if not summary["safety"]["ok"]:
             code = 1
-        elif stats.get("agent_exitcodes") and not (config.kill_after or config.faults):
+        elif stats.get("agent_exitcodes") and not vehicle_faults:
+            code = 3
+        elif summary["log_lacks"]:  # docs/run.md, "Summary and exit code"
             code = 3
     return summary, code
 
@@ -632,7 +653,8 @@ def summarise_log(path: Path, price_point) -> dict:
         if run.scenario is None or run.params is None:
             raise LogError(f"{path}: {run.metadata_note}")
         return summarise(run.assessment(price_point), dropped=run.dropped_counts(),
-                         log_truncated=run.truncated)
+                         log_truncated=run.truncated, log_lacks=run.lacks(),
+                         log_parts=len(run.parts))
 
 
 def _kill_recorder_once_logged(watch: _Watch, recorder, path: Path, n_cavs: int, n_plans: int,

@@ -351,7 +351,7 @@ def main(config: AgentConfig) -> int:
     """Run one CAV until it has left the merging zone. 0: exited at L+S; 3: gave up waiting."""
     import time
 
-    from signalfree.common.zenoh_bus import ZenohBus
+    from signalfree.common.zenoh_bus import ZenohBus, recovery_for
     from signalfree.common.zenoh_config import client_config
     from signalfree.vehicle_agent.prewarm import take_mpc
 
@@ -359,8 +359,10 @@ def main(config: AgentConfig) -> int:
     spec = config.spec
     keys = RunKeys(config.run_id)
     mpc = take_mpc(spec.vtype, params)
+    road = params.road
     with ZenohBus.open(client_config(config.endpoint, allow_remote=config.allow_remote,
-                                     security=config.security)) as zbus:
+                                     security=config.security),
+                       recovery_for(road.v_max_mps, road.ds_m, road.exit_step + 1)) as zbus:
         realtime = config.realtime is not None
         bus = channel_for(zbus, keys, spec.vid, config.network, realtime=config.realtime)
         core = AgentCore(bus, keys, spec, params, realtime=realtime, mpc=mpc)

@@ -58,8 +58,10 @@ def traffic_served(travel: Iterable[Any]) -> dict[str, Any]:
 
 
 def summarise(a: Assessment, *, dropped: Mapping[str, int] | None = None,
-              log_truncated: bool = False) -> dict[str, Any]:
-    """The run summary as a JSON-able dict (``signalfree run --json`` prints it)."""
+              log_truncated: bool = False, log_lacks: Mapping[str, int] | None = None,
+              log_parts: int = 1) -> dict[str, Any]:
+    """The run summary as a JSON-able dict (``signalfree run --json`` prints it).
+    ``log_lacks``: ``RunLog.lacks()`` ({topic: messages the log lacks}; {}: complete)."""
     trips = a.trips
     solve = [ms for t in trips.values() for ms in t.solve_ms]
     admit = {} if a.scenario is None else {v.vid: v.admit_s for v in a.scenario.vehicles}
@@ -96,6 +98,8 @@ def summarise(a: Assessment, *, dropped: Mapping[str, int] | None = None,
         "processes": len({p for t in trips.values() for p in t.pids}),
         "traffic": traffic_served(a.travel.values()),
         "log_truncated": log_truncated,
+        "log_lacks": dict(log_lacks or {}),
+        "log_parts": log_parts,
         "safety": whole["verdict"],
     }
 
@@ -141,7 +145,16 @@ def format_summary(s: Mapping[str, Any]) -> str:
     dropped = s["dropped_messages"]
     lines.append(f"dropped messages: {sum(dropped.values()) if dropped else 0}"
                  + (f" {dropped}" if dropped else ""))
-    if s.get("log_truncated"):
+    lacks = s.get("log_lacks") or {}
+    parts = s.get("log_parts", 1)
+    where = f" ({parts} parts)" if parts > 1 else ""
+    if lacks:
+        lines.append(f"log: INCOMPLETE{where}, lacks {sum(lacks.values())} message(s): "
+                     + ", ".join(f"{t} {n}" for t, n in lacks.items()))
+    elif s.get("log_truncated"):
+        lines.append(f"log: complete{where}: a part was cut off by a crashed recorder, and "
+                     "no message is missing (sequence numbers and every CAV's end)")
+    if s.get("log_truncated") and lacks:
         lines.append("log: TRUNCATED (the recorder did not close it; see `signalfree recover`)")
     safety = s["safety"]
     verdict = "SAFE" if safety.get("ok") else "UNSAFE"
