@@ -74,7 +74,13 @@ from signalfree.common.bus import (
     size_guard,
 )
 from signalfree.common.errors import ConfigError, SignalfreeError
-from signalfree.common.zenoh_config import endpoint_for, free_port, port_of, router_config
+from signalfree.common.zenoh_config import (
+    RECONNECT_PERIOD_MAX_S,
+    endpoint_for,
+    free_port,
+    port_of,
+    router_config,
+)
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +94,13 @@ HISTORY_S = 10.0  # [s sim] every publisher keeps at least this much of its mess
 # A key carries one CAV's plans (plan) or the plans of its predecessors relayed to it (relay:
 # lane leader, last perpendicular, last opposite, and what it inherits from a vanished one).
 RELAY_FAN_IN = 4
+# A bus closing within DRAIN_WINDOW_HEARTBEATS heartbeats of losing its link waits for a
+# router (DRAIN_MAX_S at most), then DRAIN_HEARTBEATS heartbeats (ZenohBus._drain)
+DRAIN_WINDOW_HEARTBEATS = 20
+DRAIN_HEARTBEATS = 3
+DRAIN_MAX_S = 10.0  # [s wall]
+NODE_CONNECT_RETRY_S = 10.0  # [s wall] a node's first connection to its router, retried
+OPEN_RETRY_PERIOD_S = 0.1  # [s wall]
 
 
 @dataclass(frozen=True)
@@ -179,6 +192,10 @@ def _guarded(what: str, fn: Callable[..., None]) -> Callable[..., None]:
 class ZenohBus:
     """A :class:`~signalfree.common.bus.Bus` on one Zenoh session, which it owns and closes."""
 
+    # [s wall] a client reconnects to a router that came back within about this long
+    # (common/zenoh_config: its connect retry)
+    reconnect_period_max_s = RECONNECT_PERIOD_MAX_S
+
     def __init__(self, session: zenoh.Session, recovery: Recovery | None = None) -> None:
         self._session = session
         self.recovery = recovery
@@ -190,22 +207,34 @@ class ZenohBus:
         self.oversized: Counter[str] = Counter()  # key -> payloads above max_payload_bytes
         self.missed: Counter[str] = Counter()  # key -> messages Zenoh could not recover
         self.evicted = 0  # publishers undeclared to keep max_publishers
-        self._links: Any = None  # link listener, declared by connected_for_s
+        self._links: Any = None  # link listener (declared with recovery, or by connected_for_s)
         self._link_up_at: float | None = None  # [s monotonic] the latest link came up
+        self._link_down_at: float | None = None  # [s monotonic] the latest link went
+        self._link_cond = threading.Condition()
+        if recovery is not None:
+            self._listen_links()
 
     @classmethod
-    def open(cls, config: zenoh.Config, recovery: Recovery | None = None) -> ZenohBus:
+    def open(cls, config: zenoh.Config, recovery: Recovery | None = None, *,
+             connect_retry_s: float = 0.0) -> ZenohBus:
         """Open a session on ``config`` (build it with ``zenoh_config``), with ``recovery``
         (default: :class:`Recovery`; none when ``SIGNALFREE_ZENOH_RECOVERY=off``).
 
         Raises ConfigError when Zenoh cannot open it (e.g. no router listens on the endpoint
-        of a client config: that fails at once rather than retrying).
+        of a client config: that fails at once, unless ``connect_retry_s`` [s wall] is given:
+        then it is retried that long; the nodes of a run use ``NODE_CONNECT_RETRY_S``, so a
+        node started while its router restarts still joins).
         """
         recovery = recovery_from_env(recovery)
-        try:
-            return cls(zenoh.open(config), recovery)
-        except zenoh.ZError as exc:
-            raise ConfigError(f"cannot open a Zenoh session: {exc}") from exc
+        deadline = time.monotonic() + connect_retry_s
+        while True:
+            try:
+                return cls(zenoh.open(config), recovery)
+            except zenoh.ZError as exc:
+                if time.monotonic() >= deadline:
+                    raise ConfigError(f"cannot open a Zenoh session: {exc}") from exc
+                log.warning("no router yet (%s); retrying", exc)
+                time.sleep(OPEN_RETRY_PERIOD_S)
 
     @property
     def session(self) -> zenoh.Session:
@@ -323,24 +352,63 @@ class ZenohBus:
         with self._lock:
             if self.closed:
                 return None
-            if self._links is None:
-                def on_event(event: Any) -> None:
-                    if event.kind == zenoh.SampleKind.PUT:
-                        self._link_up_at = time.monotonic()
-
-                try:
-                    self._links = self._session.info.declare_link_events_listener(
-                        on_event, history=False)
-                except zenoh.ZError as exc:
-                    log.debug("link events: %s", exc)
-                    return math.inf
-        if not list(self._session.info.routers_zid()):
+            if self._links is None and not self._listen_links():
+                return math.inf
+        if not self._has_router():
             return None
         up = self._link_up_at
         return math.inf if up is None else time.monotonic() - up
 
+    def _has_router(self) -> bool:
+        try:
+            return bool(list(self._session.info.routers_zid()))
+        except zenoh.ZError:
+            return False
+
+    def _listen_links(self) -> bool:
+        def on_event(event: Any) -> None:
+            with self._link_cond:
+                if event.kind == zenoh.SampleKind.PUT:
+                    self._link_up_at = time.monotonic()
+                else:
+                    self._link_down_at = time.monotonic()
+                self._link_cond.notify_all()
+
+        try:
+            self._links = self._session.info.declare_link_events_listener(on_event,
+                                                                          history=False)
+            return True
+        except zenoh.ZError as exc:
+            log.debug("link events: %s", exc)
+            return False
+
+    def _drain(self) -> None:
+        """Before closing: if this session's link went down within the last
+        ``DRAIN_WINDOW_HEARTBEATS`` heartbeats (a router crashed), wait for a router (at most
+        ``DRAIN_MAX_S``) and then ``DRAIN_HEARTBEATS`` heartbeat periods, so that subscribers
+        detect what they missed from this publisher and fetch it from its cache before the
+        cache goes with the process (a CAV that exits right after its exit plan)."""
+        r = self.recovery
+        if r is None or self._links is None or not self._publishers:
+            return
+        now = time.monotonic()
+        down = self._link_down_at
+        if down is None or now - down > DRAIN_WINDOW_HEARTBEATS * r.heartbeat_s:
+            return
+        deadline = now + DRAIN_MAX_S
+        with self._link_cond:
+            self._link_cond.wait_for(self._has_router, timeout=DRAIN_MAX_S)
+        # not a readiness wait: nothing tells a publisher that a subscriber has recovered
+        time.sleep(max(0.0, min(DRAIN_HEARTBEATS * r.heartbeat_s,
+                                deadline - time.monotonic())))
+
     def close(self) -> None:
-        """Undeclare every publisher, subscriber and token, then close the session."""
+        """Undeclare every publisher, subscriber and token, then close the session (after
+        a drain if the link went down recently: :meth:`_drain`)."""
+        with self._lock:
+            if self.closed:
+                return
+        self._drain()
         with self._lock:
             if self.closed:
                 return

@@ -78,6 +78,16 @@ _ROUTER_CONNECT_RETRY: dict[str, Any] = {
 }
 
 
+# A client's reconnection to its router after the link went (a router that crashed and came
+# back): retried every 0.1 s, doubling to at most 0.5 s, so a client is back within about
+# 0.5 s of its router (measured: Zenoh's default pace took 3.8 s after a 3 s outage).
+RECONNECT_PERIOD_MAX_S = 0.5
+_CLIENT_RETRY: dict[str, Any] = {
+    "period_init_ms": 100, "period_max_ms": round(RECONNECT_PERIOD_MAX_S * 1000),
+    "period_increase_factor": 2,
+}
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0, read, close).
 
@@ -198,7 +208,7 @@ def client_config_dict(endpoint: str, *, mode: str = "client",
                           f"{security.scheme}/...)")
     config = {
         "mode": mode,
-        "connect": {"endpoints": [endpoint]},
+        "connect": {"endpoints": [endpoint], "retry": copy.deepcopy(_CLIENT_RETRY)},
         "listen": {"endpoints": []},
         "scouting": copy.deepcopy(_SCOUTING),
     }

@@ -62,6 +62,10 @@ from signalfree.coordinator.plan_check import PlanLimits
 
 log = logging.getLogger(__name__)
 
+# After this node's own link to the router came back, tokens that went are given this many
+# reconnect periods of the bus (ZenohBus.reconnect_period_max_s: 0.5 s) before "vanished"
+LINK_SETTLE_PERIODS = 10
+
 # Drop reasons found before the books are consulted (the books add theirs: exchange.DROP_*),
 # by their old names.
 DROP_UNDECODABLE = DropReason.UNDECODABLE
@@ -386,7 +390,11 @@ class Coordinator:
         if connected_for_s is None:
             return False
         up = connected_for_s()
-        return up is None or up < 2 * self._grace
+        # the other clients reconnect within the bus's reconnect period of the router once
+        # they try; a busy one (solving) may try later: LINK_SETTLE_PERIODS of them, and its
+        # token arrives within the grace after that
+        return up is None or up < self._grace + LINK_SETTLE_PERIODS * \
+            self._bus.reconnect_period_max_s
 
     def _vanish(self, vid: str) -> None:
         if self._grace > 0 and self._link_settling():
@@ -550,13 +558,14 @@ class CoordinatorConfig:
 def _open_bus(endpoint: str, allow_remote: bool = False,
               security: NodeSecurity | None = None, road: RoadParams | None = None) -> Bus:
     # Imported here: the Zenoh bus is not needed (nor imported) by anything else in this module.
-    from signalfree.common.zenoh_bus import ZenohBus, recovery_for
+    from signalfree.common.zenoh_bus import NODE_CONNECT_RETRY_S, ZenohBus, recovery_for
     from signalfree.common.zenoh_config import client_config
 
     road = road or RoadParams()
     return ZenohBus.open(client_config(endpoint, allow_remote=allow_remote,
                                        security=security),
-                         recovery_for(road.v_max_mps, road.ds_m, road.exit_step + 1))
+                         recovery_for(road.v_max_mps, road.ds_m, road.exit_step + 1),
+                         connect_retry_s=NODE_CONNECT_RETRY_S)
 
 
 def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> int:

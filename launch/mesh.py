@@ -100,6 +100,9 @@ class Mesh:
         self.ready_s: float | None = None  # [s wall] from the first open to connected
         self.security = security  # the run's materials (None: plain)
         self.restarts = 0
+        # held while a router is down in restart(): the launcher starts no node meanwhile
+        # (a client's first connection fails at once when no router listens)
+        self.lock = threading.RLock()
 
     @property
     def hub(self):
@@ -121,15 +124,16 @@ class Mesh:
         down [s]. ``launch/restarts.py`` drives it."""
         from signalfree.common.zenoh_bus import open_router
 
-        old = self.routers[i]
-        t0 = time.perf_counter()
-        old.close()
-        if not reopen:
-            return math.inf
-        connect = [] if i == 0 else [self.hub.endpoint]
-        self.routers[i] = open_router(old.port, connect=connect, security=self.security)
-        self.restarts += 1
-        return time.perf_counter() - t0
+        with self.lock:
+            old = self.routers[i]
+            t0 = time.perf_counter()
+            old.close()
+            if not reopen:
+                return math.inf
+            connect = [] if i == 0 else [self.hub.endpoint]
+            self.routers[i] = open_router(old.port, connect=connect, security=self.security)
+            self.restarts += 1
+            return time.perf_counter() - t0
 
     def close(self) -> None:
         for router in reversed(self.routers):  # the spokes first: the hub sees them go

@@ -80,7 +80,7 @@ from signalfree.common.messages import (
 )
 from signalfree.common.signals import SignalStop
 from signalfree.common.vocabulary import EventName
-from signalfree.common.zenoh_bus import ZenohBus
+from signalfree.common.zenoh_bus import NODE_CONNECT_RETRY_S, ZenohBus
 from signalfree.common.zenoh_config import check_endpoint, client_config
 from signalfree.common.zenoh_security import NodeSecurity
 from signalfree.coordinator.exchange import SOURCE as COORDINATOR
@@ -448,7 +448,7 @@ def main(config: RecorderConfig) -> int:
     on_disk, ended = (_on_disk(config.out, keys) if config.resume
                       else (frozenset(), frozenset()))
     # The bus first: no router, no log file. Leaving the blocks closes the log before the bus.
-    with ZenohBus.open(bus_config) as bus, \
+    with ZenohBus.open(bus_config, connect_retry_s=NODE_CONNECT_RETRY_S) as bus, \
             LogSetWriter(config.out, run_id=config.run_id,
                          max_duration_s=config.max_log_duration_s,
                          max_bytes=_mb_bytes(config.max_log_size_mb),

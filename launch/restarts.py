@@ -54,8 +54,10 @@ class RecorderSupervisor:
     """
 
     def __init__(self, ctx, target, config, watch, ready_key: str, *,
-                 max_restarts: int = MAX_RESTARTS, restart: bool = True) -> None:
+                 max_restarts: int = MAX_RESTARTS, restart: bool = True,
+                 start_lock=None) -> None:
         self._ctx, self._target, self._config = ctx, target, config
+        self._start_lock = start_lock or threading.Lock()  # Mesh.lock: not while it is down
         self._watch, self._ready_key = watch, ready_key
         self.max_restarts = max_restarts
         self.restart_enabled = restart
@@ -102,7 +104,8 @@ class RecorderSupervisor:
     # -- internals ---------------------------------------------------------------------
     def _spawn(self, config) -> None:
         p = self._ctx.Process(target=self._target, args=(config,), name="recorder")
-        p.start()
+        with self._start_lock:
+            p.start()
         with self._lock:
             self._process = p
 

@@ -457,7 +457,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 max_log_size_mb=config.max_log_size_mb,
                 security=security(RECORDER))
             recorders = RecorderSupervisor(ctx, _recorder_target, rec_cfg, watch,
-                                           keys.recorder_alive())
+                                           keys.recorder_alive(), start_lock=mesh.lock)
             if not recorders.start():
                 raise SignalfreeError("the recorder did not become ready")
             node_faults = NodeFaults(config.faults, watch, recorders, mesh)
@@ -485,7 +485,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                   security=security(vid), crash_at_s=crash_at_s.get(vid),
                                   network=network)
                 p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{vid}")
-                p.start()
+                with mesh.lock:  # not while a router is down (launch/restarts.py)
+                    p.start()
                 if config.realtime:
                     # Real time: each agent ready before the next starts, so that agents
                     # that are late for their admission (a machine too slow for the pace)

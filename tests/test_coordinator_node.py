@@ -457,7 +457,8 @@ def test_main_runs_until_sigterm_and_closes_everything(monkeypatch) -> None:
             self.closed = False
 
         @classmethod
-        def open(cls, config: object) -> "FakeZenohBus":
+        def open(cls, config: object, recovery: object = None,
+                 connect_retry_s: float = 0.0) -> "FakeZenohBus":
             return cls(config)
 
         def __getattr__(self, name: str):
@@ -468,7 +469,8 @@ def test_main_runs_until_sigterm_and_closes_everything(monkeypatch) -> None:
             opened.append("closed")
 
     monkeypatch.setitem(sys.modules, "signalfree.common.zenoh_bus",
-                        types.SimpleNamespace(ZenohBus=FakeZenohBus))
+                        types.SimpleNamespace(ZenohBus=FakeZenohBus, NODE_CONNECT_RETRY_S=0,
+                                              recovery_for=lambda *args: None))
     monkeypatch.setitem(sys.modules, "signalfree.common.zenoh_config",
                         types.SimpleNamespace(client_config=lambda ep, **kw: ("config", ep)))
     if threading.current_thread() is not threading.main_thread():  # pragma: no cover

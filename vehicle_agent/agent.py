@@ -351,7 +351,7 @@ def main(config: AgentConfig) -> int:
     """Run one CAV until it has left the merging zone. 0: exited at L+S; 3: gave up waiting."""
     import time
 
-    from signalfree.common.zenoh_bus import ZenohBus, recovery_for
+    from signalfree.common.zenoh_bus import NODE_CONNECT_RETRY_S, ZenohBus, recovery_for
     from signalfree.common.zenoh_config import client_config
     from signalfree.vehicle_agent.prewarm import take_mpc
 
@@ -362,7 +362,8 @@ def main(config: AgentConfig) -> int:
     road = params.road
     with ZenohBus.open(client_config(config.endpoint, allow_remote=config.allow_remote,
                                      security=config.security),
-                       recovery_for(road.v_max_mps, road.ds_m, road.exit_step + 1)) as zbus:
+                       recovery_for(road.v_max_mps, road.ds_m, road.exit_step + 1),
+                       connect_retry_s=NODE_CONNECT_RETRY_S) as zbus:
         realtime = config.realtime is not None
         bus = channel_for(zbus, keys, spec.vid, config.network, realtime=config.realtime)
         core = AgentCore(bus, keys, spec, params, realtime=realtime, mpc=mpc)
