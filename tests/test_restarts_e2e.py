@@ -35,3 +35,23 @@ def test_a_killed_recorder_is_restarted_and_the_summary_says_what_the_log_lacks(
     said = {t: n for t, n in summary["log_lacks"].items() if t.endswith("/plan")}
     assert said == {t: n for t, n in lacking.items() if n}
     assert code == (3 if summary["log_lacks"] else 0)  # an incomplete log: exit code 3
+
+
+def test_a_crashed_router_restarted_on_its_endpoint_loses_nothing_and_changes_nothing(tmp_path):
+    # the hub router closes under every client once the run's sim time reaches 6 s, and a new
+    # one opens on the same port; deterministic, so the run must equal the fault-free one
+    from signalfree.launch.faults import Fault
+
+    from test_run_e2e import applied
+
+    sc, base, _, code0 = run(tmp_path, 6, n=8, name="base")
+    sc, out, summary, code = run(tmp_path, 6, n=8, name="router",
+                                 faults=(Fault("kill", "router", 6.0, True),))
+    fault = summary["run"]["node_faults"]
+    assert [f["target"] for f in fault] == ["router"] and fault[0]["killed"], fault
+    assert summary["run"]["router_restarts"] == 1
+    assert code0 == 0 and code == 0, summary["log_lacks"]
+    assert summary["safety"]["ok"] and summary["completed"] == 8
+    assert summary["log_lacks"] == {}
+    # no CAV waited any sim time for the outage: the applied states are the fault-free run's
+    assert applied(plans_of(out)) == applied(plans_of(base))
