@@ -233,7 +233,7 @@ class ZenohBus:
             except zenoh.ZError as exc:
                 if time.monotonic() >= deadline:
                     raise ConfigError(f"cannot open a Zenoh session: {exc}") from exc
-                log.warning("no router yet (%s); retrying", exc)
+                log.debug("no router yet (%s); retrying", exc)
                 time.sleep(OPEN_RETRY_PERIOD_S)
 
     @property

@@ -80,7 +80,7 @@ from signalfree.common.messages import (
 )
 from signalfree.common.signals import SignalStop
 from signalfree.common.vocabulary import EventName
-from signalfree.common.zenoh_bus import NODE_CONNECT_RETRY_S, ZenohBus
+from signalfree.common.zenoh_bus import ZenohBus
 from signalfree.common.zenoh_config import check_endpoint, client_config
 from signalfree.common.zenoh_security import NodeSecurity
 from signalfree.coordinator.exchange import SOURCE as COORDINATOR
@@ -364,6 +364,9 @@ class RecorderConfig:
     # ``ended``: CAVs whose end was seen before it started (it does not wait for them)
     resume: bool = False
     ended: frozenset[str] = frozenset()
+    # [s wall] retry the first connection this long (the launcher's recorders: a router may be
+    # restarting, ZenohBus.NODE_CONNECT_RETRY_S); 0: no router is an error at once (exit 2)
+    connect_retry_s: float = 0.0
 
     def __post_init__(self) -> None:
         check_endpoint(self.endpoint, allow_remote=self.allow_remote)
@@ -448,7 +451,7 @@ def main(config: RecorderConfig) -> int:
     on_disk, ended = (_on_disk(config.out, keys) if config.resume
                       else (frozenset(), frozenset()))
     # The bus first: no router, no log file. Leaving the blocks closes the log before the bus.
-    with ZenohBus.open(bus_config, connect_retry_s=NODE_CONNECT_RETRY_S) as bus, \
+    with ZenohBus.open(bus_config, connect_retry_s=config.connect_retry_s) as bus, \
             LogSetWriter(config.out, run_id=config.run_id,
                          max_duration_s=config.max_log_duration_s,
                          max_bytes=_mb_bytes(config.max_log_size_mb),

@@ -402,7 +402,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
     from signalfree.common.errors import SignalfreeError
     from signalfree.common.keys import RunKeys
-    from signalfree.common.zenoh_bus import ZenohBus
+    from signalfree.common.zenoh_bus import NODE_CONNECT_RETRY_S, ZenohBus
     from signalfree.common.zenoh_config import client_config
     from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER
     from signalfree.coordinator.node import CoordinatorConfig
@@ -455,7 +455,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 flush_interval_s=config.recorder_flush_interval_s,
                 max_log_duration_s=config.max_log_duration_s,
                 max_log_size_mb=config.max_log_size_mb,
-                security=security(RECORDER))
+                security=security(RECORDER), connect_retry_s=NODE_CONNECT_RETRY_S)
             recorders = RecorderSupervisor(ctx, _recorder_target, rec_cfg, watch,
                                            keys.recorder_alive(), start_lock=mesh.lock)
             if not recorders.start():
