@@ -82,6 +82,8 @@ COMMANDS: dict[str, CommandSpec] = {
     "study": CommandSpec("study", "the paper's parameter studies over many runs"),
     "compare": CommandSpec("compare", "crossing-order policies, the conflict-free floor and "
                                       "SUMO's signals on the same arrivals: one table"),
+    "optimum": CommandSpec("optimum", "the centralised optimum of a log's arrivals and order "
+                                      "against the DMPC's cost"),
 }
 
 Handler = Callable[[argparse.Namespace], int]

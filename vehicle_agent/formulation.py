@@ -146,10 +146,9 @@ class MpcFormulation:
                             cp.vstack([np.full(N - 1, 2.0), self.zeta[1:] - self.wv[:-1]]),
                             axis=0)]
         # conservative linearised true time, relative to t(k): t_rel[j] = t(k+j+1) − t(k)
-        E_prev0 = cp.hstack([np.zeros(1), self.E[:-1]])
-        tau_lin = self.tau_c + cp.multiply(self.g_prev, E_prev0) + cp.multiply(self.g_next, self.E)
         # solver.time_bounds = "relaxed": the bounds on Σζ Δs, as printed (loose: docs/models.md §5.4)
-        t_rel = cp.cumsum(tau_lin) if st.time_bounds == "tangent" else ds * cp.cumsum(self.zeta)
+        t_rel = (tangent_time(self.tau_c, self.g_prev, self.g_next, self.E)
+                 if st.time_bounds == "tangent" else ds * cp.cumsum(self.zeta))
         k_beta = fit.a1_mps_per_j * KJ / abs(road.a_min_mps2)  # [s per kJ]
         self.k_beta = k_beta
         cons += [t_rel + sig[0] >= self.t_lb,
@@ -229,6 +228,20 @@ class MpcFormulation:
         F2 = _diff0(vals["S2"]) if self.vtype == "shev" else np.zeros_like(E)
         vals["F1"], vals["F2"], vals["Fb"] = F1, F2, F_w - F1 - F2
         return vals
+
+
+def tangent_time(tau_c, g_prev, g_next, E: cp.Expression) -> cp.Expression:
+    """The linearised true time of a plan, relative to its start: element j is t(k+j+1) − t(k).
+
+    Each step's true time τ(E_j, E_{j+1}) is replaced by its tangent at a reference,
+    ``tau_c + g_prev·E_j + g_next·E_{j+1}`` (coefficients from
+    :func:`~signalfree.vehicle_agent.mpc.time_tangents`; E_0, the measured energy, is data, so
+    ``g_prev[0]`` multiplies 0). τ is convex, so the tangent never exceeds it: a lower bound
+    on this expression is a conservative lower bound on the true time. ``E`` [kJ] is
+    E_{1..N}; the coefficients may be Parameters or arrays.
+    """
+    E_prev0 = cp.hstack([np.zeros(1), E[:-1]])
+    return cp.cumsum(tau_c + cp.multiply(g_prev, E_prev0) + cp.multiply(g_next, E))
 
 
 def _diff0(x: np.ndarray) -> np.ndarray:

@@ -98,6 +98,46 @@ class MpcResult:
     inputs: np.ndarray = field(repr=False)  # (N, 3) planned forces [N]
 
 
+def time_tangents(ref_kj: np.ndarray, params: Params
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The tangent of the true step times at a reference plan, and the plan's true 1/v.
+
+    ``ref_kj``: E [kJ] at positions k..k+N (E_k, the measured energy, first). Returns
+    (τ_c, g_prev, g_next, ζ_ref) with τ_j ≈ τ_c,j + g_prev,j E_j + g_next,j E_{j+1} (the
+    coefficients ``formulation.tangent_time`` takes; E_k's term is folded into τ_c,0 and
+    g_prev,0 = 0) and ζ_ref the reference's true time per metre of each step (what the power
+    bounds use with ``solver.power_bounds = "reference"``).
+    """
+    road, ds = params.road, params.road.ds_m
+    mass = params.body.mass_kg
+    c = 2.0 * KJ / mass  # v² = c·E[kJ]
+    e_min_kj = 0.5 * mass * road.v_min_mps**2 / KJ
+    floor_kj = 0.5 * mass * params.solver.linearisation_floor_mps**2 / KJ
+    trapezoid = params.solver.trapezoid_time
+    # Any tangent of the convex τ lies below it, so a floor on the reference speed keeps
+    # the bounds conservative while keeping the slopes (and Clarabel's data) moderate.
+    e0 = max(float(ref_kj[0]), 1e-12)  # measured, exact: never floored
+    u_true = np.sqrt(c * np.maximum(ref_kj, e_min_kj))
+    u_true[0] = math.sqrt(c * e0)
+    zeta_ref = 2.0 / (u_true[:-1] + u_true[1:]) if trapezoid else 1.0 / u_true[:-1]
+    ref_kj = np.maximum(ref_kj, floor_kj)
+    ref_kj[0] = e0
+    u = np.sqrt(c * ref_kj)
+    if trapezoid:
+        S = u[:-1] + u[1:]
+        tau = 2 * ds / S
+        g_prev = -ds * c / (S**2 * u[:-1])
+        g_next = -ds * c / (S**2 * u[1:])
+    else:
+        tau = ds / u[:-1]
+        g_prev = -0.5 * tau / ref_kj[:-1]  # τ = Δs (c E)^-½, dτ/dE = −τ / (2E)
+        g_next = np.zeros_like(tau)
+    tau_c = tau - g_prev * ref_kj[:-1] - g_next * ref_kj[1:]
+    tau_c[0] += g_prev[0] * ref_kj[0]  # E_0 is data: fold its term into the constant
+    g_prev[0] = 0.0
+    return tau_c, g_prev, g_next, zeta_ref
+
+
 def _set_value(param: cp.Parameter, value) -> None:
     """The plain path's ``put``: the value goes to cvxpy's Parameter."""
     param.value = value
@@ -161,30 +201,15 @@ class LocalMpc:
 
     def _linearise(self, ref_kj: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(τ_c, g_prev, g_next): the tangent of the true step times at the reference."""
-        ds, c = self.p.road.ds_m, self.form.c_speed
-        # Any tangent of the convex τ lies below it, so a floor on the reference speed keeps
-        # the bounds conservative while keeping the slopes (and Clarabel's data) moderate.
-        e0 = max(float(ref_kj[0]), 1e-12)  # measured, exact: never floored
-        u_true = np.sqrt(c * np.maximum(ref_kj, self.e_min_kj))
-        u_true[0] = math.sqrt(c * e0)
-        self._zeta_ref = (2.0 / (u_true[:-1] + u_true[1:]) if self.p.solver.trapezoid_time
-                          else 1.0 / u_true[:-1])
-        ref_kj = np.maximum(ref_kj, self._floor_kj)
-        ref_kj[0] = e0
-        u = np.sqrt(c * ref_kj)
-        if self.p.solver.trapezoid_time:
-            S = u[:-1] + u[1:]
-            tau = 2 * ds / S
-            g_prev = -ds * c / (S**2 * u[:-1])
-            g_next = -ds * c / (S**2 * u[1:])
-        else:
-            tau = ds / u[:-1]
-            g_prev = -0.5 * tau / ref_kj[:-1]  # τ = Δs (c E)^-½, dτ/dE = −τ / (2E)
-            g_next = np.zeros_like(tau)
-        tau_c = tau - g_prev * ref_kj[:-1] - g_next * ref_kj[1:]
-        tau_c[0] += g_prev[0] * ref_kj[0]  # E_0 is data: fold its term into the constant
-        g_prev[0] = 0.0
+        tau_c, g_prev, g_next, self._zeta_ref = time_tangents(ref_kj, self.p)
         return tau_c, g_prev, g_next
+
+    def prepare(self, state: VehicleState, bounds: TimeBounds, ref_kj: np.ndarray) -> None:
+        """Set every Parameter of ``form.problem`` for a solve from ``state`` under ``bounds``,
+        with the time tangents and the power bounds' 1/v at the reference ``ref_kj`` (E [kJ]
+        at positions k..k+N). What :meth:`solve` does before each solve; public so that a
+        problem built of several formulations (``launch/optimum.py``) sets them the same way."""
+        self._set_parameters(state, bounds, self._linearise(np.asarray(ref_kj, dtype=float)))
 
     def _row_minima(self, tau_c, g_prev, g_next) -> tuple[np.ndarray, np.ndarray]:
         """Smallest values of the linearised t_rel rows (and of t_rel − k_β E) over the E box."""
@@ -311,7 +336,7 @@ class LocalMpc:
         ref = self._reference(state)
         for _ in range(1 + st.max_relinearisations):
             try:
-                self._set_parameters(state, bounds, self._linearise(ref))
+                self.prepare(state, bounds, ref)
                 status, vals_i, it, ms = self._solve_once()
             except (ValueError, ArithmeticError, cp.error.SolverError):  # numerical trouble
                 break  # keep the best plan so far (if any)

@@ -20,6 +20,7 @@ Use::
     a.mean_travel_time_s             # over completed trips
     a.incomplete, a.missing          # started and not finished; in the scenario, never seen
     a.costs["v03"].pence_total       # launch/analysis/cost.TripCost (when a price is given)
+    a.objectives["v03"].total        # the MPC's objective over the trip (analysis/objective.py)
     a.to_dict()                      # JSON-able
 
 From a log, ``open_log(path).assessment(price)`` does the same (``launch/logs.py``).
@@ -72,6 +73,7 @@ from signalfree.launch.analysis.cost import (
     shev_energy_per_soc_j,
     trip_cost,
 )
+from signalfree.launch.analysis.objective import TripObjective, trip_objective
 from signalfree.launch.analysis.prices import PricePoint
 from signalfree.launch.analysis.safety import Finding, Verdict, check
 from signalfree.launch.analysis.trips import Trip, trips_from_plans
@@ -129,6 +131,8 @@ class Assessment:
     missing: tuple[str, ...]  # in the scenario, no plan at all
     price: PricePoint | None = None
     costs: Mapping[str, TripCost] = field(default_factory=dict)  # vid -> cost (priced trips)
+    # vid -> the MPC's objective over the trip (analysis/objective.py), completed trips only
+    objectives: Mapping[str, TripObjective] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -311,6 +315,12 @@ def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
         if tt is not None:
             travel[vid] = tt
     incomplete = tuple(v for v in trips if v not in travel)
+    objectives: dict[str, TripObjective] = {}
+    for vid, tt in travel.items():
+        try:
+            objectives[vid] = trip_objective(trips[vid], tt.arrival_s, params)
+        except ValueError:  # a record that cannot be costed (non-finite): no objective
+            pass
 
     costs: dict[str, TripCost] = {}
     if price is not None:
@@ -330,7 +340,7 @@ def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
     verdict = _merge(safety, extra_v, extra_w, len(trips), trips)
     return Assessment(params=params, scenario=scenario, trips=trips, verdict=verdict,
                       travel=travel, incomplete=incomplete, missing=missing, price=price,
-                      costs=costs)
+                      costs=costs, objectives=objectives)
 
 
 def _check_price(price: PricePoint, vtypes: set[str]) -> None:

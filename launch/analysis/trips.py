@@ -48,6 +48,8 @@ class Trip:
     max_step_time_error_s: float  # largest |planned − applied| time of a step [s]
     pids: frozenset[int]
     duplicate_steps: int = 0  # plan messages of an already recorded k (ignored)
+    fuel_steps_g: np.ndarray | None = None  # fuel burnt up to each k [g]
+    elec_steps_J: np.ndarray | None = None  # battery energy drawn up to each k [J]
 
     @property
     def entry_s(self) -> float:
@@ -82,7 +84,9 @@ def trip_from_plans(vid: str, plans: Sequence[PlanMessage]) -> Trip | None:
         max_step_time_error_s=max(
             (abs((a.pred_t[1] - a.pred_t[0]) - (b.t - a.t)) for a, b in zip(ordered, ordered[1:])
              if len(a.pred_t) > 1 and b.k == a.k + 1), default=0.0),
-        pids=frozenset(m.pid for m in ordered), duplicate_steps=len(plans) - len(ordered))
+        pids=frozenset(m.pid for m in ordered), duplicate_steps=len(plans) - len(ordered),
+        fuel_steps_g=np.array([m.fuel_g for m in ordered], dtype=float),
+        elec_steps_J=np.array([m.elec_J for m in ordered], dtype=float))
 
 
 def trips_from_plans(plans_by_vid: Mapping[str, Sequence[PlanMessage]]) -> dict[str, Trip]:
