@@ -42,6 +42,11 @@ Use::
         result = optimise(vehicles_of(log), log.params)
     result.iterations, result.assessment.ok, result.assessment.objectives["v03"].total
 
+``--entry`` says how the entries are treated: ``rule`` (the default, as above), ``free``
+(t_i(0) ≥ arrival_i and the rear-end rule from s = 0, no entry rule: what the rule costs) or
+``log`` (t_i(0) fixed at the run's own entries: only the control zone is optimised, so the gap
+is what the receding horizon and the decentralisation cost there).
+
 ``signalfree optimum LOG [--json]`` (:func:`command`) prints the DMPC's objective (from the
 log, by its assessment), the optimum's and the gap, per vehicle type and in total. Exit codes:
 0 done; 2 a log without the ``scenario`` and ``params`` metadata, or with no completed trip;
@@ -63,7 +68,12 @@ from signalfree.common.errors import ConfigError, SignalfreeError
 from signalfree.common.params import Params
 
 HEADLINE_KEYS = ("log", "n_vehicles", "iterations", "converged", "solve_s", "max_slack_s",
-                 "optimum_ok", "by_type", "total", "entry_rule")
+                 "optimum_ok", "by_type", "total", "entry")
+# How the joint problem treats each CAV's entry into the control zone (``--entry``):
+ENTRY_RULE = "rule"  # t_i(0) ≥ arrival_i under the entry rule (the default)
+ENTRY_FREE = "free"  # t_i(0) ≥ arrival_i, rear-end rule from s = 0 only: what the rule costs
+ENTRY_LOG = "log"  # t_i(0) = the DMPC's own entry: only the control zone is optimised
+ENTRY_MODES = (ENTRY_RULE, ENTRY_FREE, ENTRY_LOG)
 
 
 @dataclass(frozen=True)
@@ -77,6 +87,7 @@ class OptimumVehicle:
     arrival_s: float  # reached s = 0 [s]
     v0_mps: float  # speed at s = 0
     energy_ref_j: np.ndarray | None = None  # E at s = 0..L+S to start the sequence from [J]
+    entry_s: float | None = None  # when the run's CAV entered the control zone [s]
 
 
 def vehicles_of(log) -> list[OptimumVehicle]:
@@ -98,7 +109,8 @@ def vehicles_of_run(assessment, scenario, params: Params) -> list[OptimumVehicle
         if spec is None:
             continue
         out.append(OptimumVehicle(vid, trip.vtype, trip.direction, trip.order, spec.arrival_s,
-                                  float(trip.v_mps[0]), 0.5 * mass * trip.v_mps**2))
+                                  float(trip.v_mps[0]), 0.5 * mass * trip.v_mps**2,
+                                  float(trip.t_s[0])))
     if not out:
         raise ConfigError("no completed trip of the scenario to optimise")
     return sorted(out, key=lambda v: (v.order, v.vid))
@@ -126,7 +138,7 @@ class JointProblem:
     """The joint problem of ``vehicles`` (in crossing order), built once with Parameters."""
 
     def __init__(self, vehicles: Sequence[OptimumVehicle], params: Params, *,
-                 entry_rule: bool = True, entry_margin_s: float | None = None) -> None:
+                 entry: str = ENTRY_RULE, entry_margin_s: float | None = None) -> None:
         import cvxpy as cp
 
         from signalfree.common.fits import velocity_upper_fit
@@ -140,7 +152,11 @@ class JointProblem:
         road = params.road
         self.N = N = road.exit_step  # the whole path: positions 1..α are E's N variables
         self.long = params.replace(road={"horizon_steps": N})
-        self.entry_rule = entry_rule
+        if entry not in ENTRY_MODES:
+            raise ConfigError(f"entry must be one of {', '.join(ENTRY_MODES)}, got {entry!r}")
+        if entry == ENTRY_LOG and any(v.entry_s is None for v in vehicles):
+            raise ConfigError("entry 'log' needs every vehicle's recorded entry_s")
+        self.entry = entry
         self.margin_s = DEFAULT_ENTRY_MARGIN_S if entry_margin_s is None else entry_margin_s
         ds = road.ds_m
         n = len(self.vehicles)
@@ -167,6 +183,8 @@ class JointProblem:
         k_in, k_out = road.entry_step, road.exit_step
         arrival = np.array([v.arrival_s for v in self.vehicles])
         cons = [self.t0 >= arrival]
+        if entry == ENTRY_LOG:
+            cons.append(self.t0 == np.array([v.entry_s for v in self.vehicles]))
         self.leader: list[int | None] = []
         for i, v in enumerate(self.vehicles):
             cons += forms[i].problem.constraints
@@ -179,7 +197,7 @@ class JointProblem:
                          # β: t_i − t_h ≥ (v_i − v_h)/|a_min|, v_i ≤ f*(E_i), v_h ≥ w_h
                          lo[i][1:] - forms[i].k_beta * forms[i].E + s_beta
                          >= up[h][1:] + (fit.a0_mps - forms[h].wv) / a_brake]
-                if entry_rule:
+                if entry == ENTRY_RULE:
                     gap = entry_gap_s(v.v0_mps, self.vehicles[h].v0_mps, road,
                                       params.body.mass_kg, self.margin_s, fit)
                     cons += [self.t0[i] >= self.t0[h] + gap,
@@ -288,21 +306,23 @@ def _record(vehicles, sol, params: Params) -> tuple[dict[str, list], float]:
     return plans, worst
 
 
-def optimise(vehicles: Sequence[OptimumVehicle], params: Params, *, entry_rule: bool = True,
+def optimise(vehicles: Sequence[OptimumVehicle], params: Params, *, entry: str = ENTRY_RULE,
              entry_margin_s: float | None = None, max_iterations: int = 30,
-             rel_tol: float = 1e-5, speed_tol_mps: float = 1e-2, scenario=None,
+             rel_tol: float = 5e-5, speed_tol_mps: float | None = None, scenario=None,
              progress=None) -> OptimumResult:
     """The convex–concave sequence of the joint problem (see the module docstring).
 
     Starts from each vehicle's ``energy_ref_j`` (else constant speed v0) and stops when the
-    objective changes by less than ``rel_tol`` (relative) and no speed of the plan moves by
-    more than ``speed_tol_mps``, with every slack under ``solver.slack_tol_s``; or after
-    ``max_iterations`` solves (``converged`` False).
+    objective changes by less than ``rel_tol`` (relative; the default 5e-5 is ~0.05 on the
+    paper's 20 CAVs, whose sequence then still descends by about as much again: it converges
+    linearly, ~0.8 per solve) with every slack under ``solver.slack_tol_s`` (and, if
+    ``speed_tol_mps`` is given, no planned speed moved by more); or after ``max_iterations``
+    solves (``converged`` False).
     """
     from signalfree.launch.analysis.assessment import assess
 
     t_build = time.perf_counter()
-    joint = JointProblem(vehicles, params, entry_rule=entry_rule, entry_margin_s=entry_margin_s)
+    joint = JointProblem(vehicles, params, entry=entry, entry_margin_s=entry_margin_s)
     road, mass = params.road, params.body.mass_kg
     e_min = 0.5 * mass * road.v_min_mps**2 / 1e3
     e_max = 0.5 * mass * road.v_max_mps**2 / 1e3
@@ -335,7 +355,7 @@ def optimise(vehicles: Sequence[OptimumVehicle], params: Params, *, entry_rule: 
         if progress is not None:
             progress(it, sol["objective"], moved)
         slack_ok = float(np.max(sol["slack"])) <= params.solver.slack_tol_s
-        if (len(history) > 1 and slack_ok and moved <= speed_tol_mps
+        if (len(history) > 1 and slack_ok and (speed_tol_mps is None or moved <= speed_tol_mps)
                 and abs(history[-1] - history[-2]) <= rel_tol * abs(history[-1])):
             converged = True
             break
@@ -346,12 +366,13 @@ def optimise(vehicles: Sequence[OptimumVehicle], params: Params, *, entry_rule: 
 
 
 # -- the comparison -----------------------------------------------------------------------
-TERMS = ("time", "brake", "energy", "soc", "total")
+TERMS = ("time", "brake", "energy", "soc", "total")  # weighted (TripObjective)
+QUANTITIES = ("entry_delay_s", "control_zone_s", "brake_kj", "fuel_g", "elec_kj")  # summed
 
 
 def _sums(objectives, vids) -> dict[str, float]:
     rows = [objectives[v] for v in vids]
-    out = {term: math.fsum(getattr(o, term) for o in rows) for term in TERMS}
+    out = {term: math.fsum(getattr(o, term) for o in rows) for term in TERMS + QUANTITIES}
     out["n"] = len(rows)
     return out
 
@@ -379,11 +400,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", metavar="LOG", help="an MCAP log of a run (with its scenario "
                                                    "and params metadata)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--no-entry-rule", action="store_true",
-                        help="drop the entry rule (t_i(0) ≥ arrival only; the rear-end rule "
-                             "still holds from s = 0): what the rule itself costs")
+    parser.add_argument("--entry", choices=ENTRY_MODES, default=ENTRY_RULE,
+                        help="each CAV's entry time: 'rule' (default) any t ≥ its arrival under "
+                             "the entry rule; 'free' any t ≥ its arrival, the rear-end rule "
+                             "from s = 0 only (what the entry rule costs); 'log' the run's own "
+                             "entries (only the control zone is optimised)")
     parser.add_argument("--max-iterations", type=int, default=30, metavar="N",
                         help="most solves of the convex–concave sequence (default 30)")
+    parser.add_argument("--rel-tol", type=float, default=5e-5, metavar="R",
+                        help="stop once a solve changes the objective by less than this "
+                             "fraction (default 5e-5)")
     parser.add_argument("--progress", action="store_true",
                         help="one line per solve on stderr")
 
@@ -392,7 +418,7 @@ def _print_table(out: dict[str, Any]) -> None:
     print(f"optimum of {out['log']}: {out['n_vehicles']} CAVs, "
           f"{out['iterations']} solves ({'converged' if out['converged'] else 'NOT converged'}"
           f", {sum(out['solve_cpu_s']):.1f} s CPU solving, {out['build_s']:.1f} s building), "
-          f"entry rule {'on' if out['entry_rule'] else 'off'}; largest slack "
+          f"entries: {out['entry']}; largest slack "
           f"{out['max_slack_s']:.2g} s; optimum {'SAFE' if out['optimum_ok'] else 'UNSAFE'} "
           f"by the assessment")
     head = (f"{'type':<6}{'n':>4}  {'DMPC':>10}{'optimum':>10}{'gap':>9}{'gap %':>8}   "
@@ -405,6 +431,11 @@ def _print_table(out: dict[str, Any]) -> None:
         terms = "".join(f"{d[t]:>7.2f}/{o[t]:<7.2f}" for t in ("time", "brake", "energy", "soc"))
         print(f"{name:<6}{r['n']:>4}  {d['total']:>10.2f}{o['total']:>10.2f}{r['gap']:>9.2f}"
               f"{rel:>8}   {terms}")
+    t = out["total"]
+    n = max(t["n"], 1)
+    print(f"mean entry delay {t['dmpc']['entry_delay_s'] / n:.3f} s (DMPC) / "
+          f"{t['optimum']['entry_delay_s'] / n:.3f} s (optimum); mean control-zone time "
+          f"{t['dmpc']['control_zone_s'] / n:.3f} s / {t['optimum']['control_zone_s'] / n:.3f} s")
     print("terms: DMPC/optimum; cost = the MPC's objective over each trip, time counted from "
           "arrival (launch/analysis/objective.py)")
     if out["total"]["gap"] < 0:
@@ -419,6 +450,8 @@ def command(args: argparse.Namespace) -> int:
 
     if args.max_iterations < 1:
         raise ConfigError("--max-iterations must be >= 1")
+    if not (math.isfinite(args.rel_tol) and args.rel_tol > 0):
+        raise ConfigError("--rel-tol must be a positive number")
     with open_log(args.log) as log:
         vehicles = vehicles_of(log)
         dmpc = log.assessment()
@@ -429,15 +462,16 @@ def command(args: argparse.Namespace) -> int:
             print(f"solve {it + 1}: objective {value:.6f}, speeds moved {moved:.3g} m/s",
                   file=sys.stderr)
 
-    result = optimise(vehicles, params, entry_rule=not args.no_entry_rule,
+    result = optimise(vehicles, params, entry=args.entry,
                       entry_margin_s=scenario.entry_margin_s,
-                      max_iterations=args.max_iterations, scenario=scenario, progress=progress)
+                      max_iterations=args.max_iterations, rel_tol=args.rel_tol,
+                      scenario=scenario, progress=progress)
     cmp = comparison(dmpc.objectives, result.assessment.objectives, vehicles)
     out = {"log": str(args.log), "n_vehicles": len(vehicles), "iterations": result.iterations,
            "converged": result.converged, "solve_s": result.solve_s,
            "solve_cpu_s": result.solve_cpu_s, "build_s": result.build_s,
            "objective_history": result.objective_history, "max_slack_s": result.max_slack_s,
-           "plant_mismatch_j": result.plant_mismatch_j, "entry_rule": not args.no_entry_rule,
+           "plant_mismatch_j": result.plant_mismatch_j, "entry": args.entry,
            "optimum_ok": result.assessment.ok,
            "optimum_violations": [f.message for f in result.assessment.verdict.violations],
            "dmpc_ok": dmpc.ok, **cmp,

@@ -13,7 +13,7 @@ from signalfree.common.scenario import entry_gap_s, from_vehicles
 from signalfree.launch.analysis.assessment import assess
 from signalfree.launch.analysis.run_metadata import params_record, scenario_record
 from signalfree.launch.inprocess import run_inprocess
-from signalfree.launch.optimum import comparison, optimise, vehicles_of_run
+from signalfree.launch.optimum import ENTRY_LOG, comparison, optimise, vehicles_of_run
 from signalfree.launch.recording import LogWriter
 from tests.conftest import run_cli
 
@@ -79,6 +79,20 @@ def test_the_optimum_is_no_worse_than_the_dmpc_it_started_from(three):
     assert cmp["total"]["gap"] >= -1e-3 * cmp["total"]["optimum"]["total"]
     hist = result.objective_history
     assert all(b <= a + 1e-6 * abs(a) for a, b in zip(hist, hist[1:]))  # a descent sequence
+
+
+def test_entries_fixed_at_the_run_s_own(three):
+    """``entry="log"``: the run's entries are kept, only the control zone is optimised; the
+    optimum can then only be worse than with its entries free under the rule."""
+    scenario, dmpc, vehicles, free = three
+    fixed = optimise(vehicles, P, entry=ENTRY_LOG, scenario=scenario)
+    assert fixed.assessment.ok
+    for v in vehicles:
+        assert fixed.assessment.travel[v.vid].entry_s == pytest.approx(v.entry_s, abs=1e-7)
+    total = {name: sum(o.total for o in r.assessment.objectives.values())
+             for name, r in (("fixed", fixed), ("free", free))}
+    assert total["free"] <= total["fixed"] + 1e-3
+    assert total["fixed"] <= sum(o.total for o in dmpc.objectives.values()) + 1e-3
 
 
 def test_the_assessed_brake_work_is_the_optimum_s_own(three):
