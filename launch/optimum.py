@@ -367,6 +367,9 @@ def optimise(vehicles: Sequence[OptimumVehicle], params: Params, *, entry: str =
 
 # -- the comparison -----------------------------------------------------------------------
 TERMS = ("time", "brake", "energy", "soc", "total")  # weighted (TripObjective)
+# a gap below −this fraction of the optimum is reported as negative; above it, it is the
+# solver's and the plant accounting's noise (~1e-7 of the cost)
+NEGATIVE_REL = 1e-5
 QUANTITIES = ("entry_delay_s", "control_zone_s", "brake_kj", "fuel_g", "elec_kj")  # summed
 
 
@@ -438,9 +441,12 @@ def _print_table(out: dict[str, Any]) -> None:
           f"{t['dmpc']['control_zone_s'] / n:.3f} s / {t['optimum']['control_zone_s'] / n:.3f} s")
     print("terms: DMPC/optimum; cost = the MPC's objective over each trip, time counted from "
           "arrival (launch/analysis/objective.py)")
-    if out["total"]["gap"] < 0:
-        print("the gap is negative: the sequence found a local optimum worse than the DMPC's "
-              "run (a convex–concave sequence is not a global method)")
+    negative = [name for name, r in rows
+                if r["gap"] < -NEGATIVE_REL * abs(r["optimum"]["total"])]
+    if negative:
+        print(f"the gap is negative ({', '.join(negative)}): the sequence found a local "
+              "optimum worse than the DMPC's run there (a convex–concave sequence is not a "
+              "global method, and the cost is the plant's, the optimum plans on the model)")
 
 
 def command(args: argparse.Namespace) -> int:

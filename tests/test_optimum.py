@@ -124,6 +124,10 @@ def test_optimum_cli_json_on_a_log(tmp_path, capsys):
     row = data["total"]
     assert row["gap"] == pytest.approx(row["dmpc"]["total"] - row["optimum"]["total"])
     assert set(data["by_type"]) == {"cv"}
+    code, out, err = run_cli(capsys, "optimum", path, "--entry", "log")
+    assert code == 0, err
+    assert "entries: log" in out and out.splitlines()[-1].startswith("terms: DMPC/optimum")
+    assert any(line.startswith("total") for line in out.splitlines())
 
 
 def test_optimum_cli_needs_the_metadata(tmp_path, capsys):
