@@ -480,6 +480,8 @@ def command(args: argparse.Namespace) -> int:
            "plant_mismatch_j": result.plant_mismatch_j, "entry": args.entry,
            "optimum_ok": result.assessment.ok,
            "optimum_violations": [f.message for f in result.assessment.verdict.violations],
+           "optimum_warnings": {k: n for k, n in result.assessment.verdict.counts().items()
+                                if n},
            "dmpc_ok": dmpc.ok, **cmp,
            "vehicles": {v.vid: {"vtype": v.vtype, "dmpc": dmpc.objectives[v.vid].to_dict(),
                                 "optimum": result.assessment.objectives[v.vid].to_dict()}
