@@ -58,6 +58,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -67,8 +68,6 @@ import numpy as np
 from signalfree.common.errors import ConfigError, SignalfreeError
 from signalfree.common.params import Params
 
-HEADLINE_KEYS = ("log", "n_vehicles", "iterations", "converged", "solve_s", "max_slack_s",
-                 "optimum_ok", "by_type", "total", "entry")
 # How the joint problem treats each CAV's entry into the control zone (``--entry``):
 ENTRY_RULE = "rule"  # t_i(0) ≥ arrival_i under the entry rule (the default)
 ENTRY_FREE = "free"  # t_i(0) ≥ arrival_i, rear-end rule from s = 0 only: what the rule costs
@@ -452,7 +451,6 @@ def _print_table(out: dict[str, Any]) -> None:
 def command(args: argparse.Namespace) -> int:
     from signalfree.launch.jsonsafe import json_safe
     from signalfree.launch.logs import open_log
-    import sys
 
     if args.max_iterations < 1:
         raise ConfigError("--max-iterations must be >= 1")
