@@ -19,6 +19,8 @@ from signalfree.common.params import Params
 from signalfree.common.scenario import generate, paper_default
 from signalfree.launch.compare import Row, compare, format_table
 
+ENTRY_RULES_COMPARED = ("delay", "plan")  # the paper's entry rule, then the plan entry rule
+
 
 def mean_row(rows: list[Row]) -> Row:
     """The mean of one row over several scenarios (means of the per-scenario figures)."""
@@ -49,7 +51,7 @@ def main() -> None:
     for key, (title, sc) in cases.items():
         if args.only and key != args.only:
             continue
-        rows = compare(sc, params)
+        rows = compare(sc, params, entry_rules=ENTRY_RULES_COMPARED)
         out[title] = [r.to_dict() for r in rows]
         if not args.json:
             print(title)
@@ -58,7 +60,8 @@ def main() -> None:
     seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     if seeds and args.only in (None, "seeds"):
         per_seed = [compare(generate(20, 700.0, seed=s, fleet="mixed", road=params.road,
-                                     body=params.body), params) for s in seeds]
+                                     body=params.body), params,
+                            entry_rules=ENTRY_RULES_COMPARED) for s in seeds]
         title = f"20 mixed, 700 veh/h/lane, mean over seeds {','.join(map(str, seeds))}"
         rows = [mean_row(group) for group in zip(*per_seed)]
         out[title] = [r.to_dict() for r in rows]

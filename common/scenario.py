@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import bisect
 import copy
+import dataclasses
 import json
 import math
 import tomllib
@@ -48,7 +49,8 @@ from signalfree.common.vocabulary import DIRECTIONS, VEHICLE_TYPES
 
 SCHEMA_VERSION = 1  # of Scenario.to_dict
 FLEETS = ("mixed", "cv", "shev", "bev")
-ENTRY_RULES = ("delay", "strict")
+ENTRY_RULE_PLAN = "plan"  # admit at arrival; the agent holds by its leader's plan (entry_hold_plan)
+ENTRY_RULES = ("delay", "strict", ENTRY_RULE_PLAN)
 DEFAULT_ENTRY_MARGIN_S = 0.5  # [s] margin added to β(0) between a CAV and its lane leader
 # the most CAVs one scenario may hold: ~35 h of arrivals at 700 veh/h on each of 4 lanes
 MAX_VEHICLES = 100_000
@@ -131,7 +133,7 @@ class Scenario:
     rate_veh_h_lane: float | None  # Poisson rate per lane [veh/h] (None: explicit, not given)
     fleet: str  # "mixed" | "cv" | "shev" | "bev"
     vehicles: tuple[VehicleSpec, ...]
-    entry_rule: str = "delay"  # "delay" | "strict" (see module docstring)
+    entry_rule: str = "delay"  # "delay" | "strict" | "plan" (see module docstring)
     entry_margin_s: float = DEFAULT_ENTRY_MARGIN_S  # margin over β(0) used by the rule [s]
     source: str = "generated"  # "generated" (sampled) | "explicit" (a given vehicle list)
     # [params] table of a scenario file, untouched: the caller builds Params.from_dict(...)
@@ -318,7 +320,7 @@ def _admit(arrivals: Sequence[_Arrival], road: RoadParams, body: BodyParams, rul
             a = arrivals[j]
             t = a.arrival_s
             leader = lane_last.get(a.direction)
-            if leader is not None:
+            if leader is not None and rule == "delay":
                 t = max(t, leader[0] + entry_gap_s(a.v0_mps, leader[1], road, body.mass_kg,
                                                    margin_s, fit))
             # Assumption 2: push past every earlier admission closer than the separation.
@@ -350,6 +352,20 @@ def _admit(arrivals: Sequence[_Arrival], road: RoadParams, body: BodyParams, rul
                 "(use entry_rule = 'delay' to delay these entries): "
                 + "; ".join(c.message for c in conflicts))
     return specs
+
+
+def with_entry_rule(scenario: Scenario, entry_rule: str, road: RoadParams | None = None,
+                    body: BodyParams | None = None) -> Scenario:
+    """The same arrivals (vids, types, directions, arrival times, speeds) admitted again under
+    ``entry_rule``, with the scenario's margin: to compare entry rules on the same traffic."""
+    _choice("entry_rule", entry_rule, ENTRY_RULES)
+    if entry_rule == scenario.entry_rule:
+        return scenario
+    arrivals = [_Arrival(v.arrival_s, v.v0_mps, v.direction, v.vtype, v.vid)
+                for v in scenario.vehicles]
+    specs = _admit(arrivals, road or RoadParams(), body or BodyParams(), entry_rule,
+                   scenario.entry_margin_s)
+    return dataclasses.replace(scenario, vehicles=specs, entry_rule=entry_rule)
 
 
 # ----------------------------------------------------------------------------- construction

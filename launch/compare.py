@@ -21,7 +21,7 @@ Use::
     print(format_table(rows))
 
 or ``signalfree compare [--scenario FILE | --vehicles N --rate R --seed S --fleet F]
-[--orders fifo,mindelay] [--sumo | --no-sumo] [--json]``.
+[--orders fifo,mindelay] [--entry-rules delay,plan] [--sumo | --no-sumo] [--json]``.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from signalfree.common.params import Params
-from signalfree.common.scenario import Scenario
+from signalfree.common.scenario import ENTRY_RULES, Scenario, with_entry_rule
 from signalfree.coordinator.ordering import DEFAULT_ORDER, ORDER_POLICIES
 from signalfree.launch.analysis.assessment import assess
 
@@ -74,12 +74,18 @@ def _run(scenario: Scenario, params: Params, order: str = DEFAULT_ORDER):
     return run_inprocess(scenario, params, order=order)
 
 
+def _suffix(scenario: Scenario) -> str:
+    """How a row names its entry rule: nothing for the paper's ("delay")."""
+    return "" if scenario.entry_rule == "delay" else f", {scenario.entry_rule} entry"
+
+
 def policy_row(scenario: Scenario, params: Params, order: str = DEFAULT_ORDER) -> Row:
     r = _run(scenario, params, order=order)
     a = assess(r.plans, params, scenario=scenario)
     mean, p95 = _stats([t.total_s for t in a.travel.values()])
     cpu = r.ordering.get("decision_cpu_s")
-    return Row(f"signalfree {order}", len(a.travel), mean, p95, len(a.verdict.violations),
+    return Row(f"signalfree {order}{_suffix(scenario)}", len(a.travel), mean, p95,
+               len(a.verdict.violations),
                r.ordering.get("reordered", 0),
                float(np.percentile(cpu, 99)) * 1e3 if cpu else None)
 
@@ -96,7 +102,7 @@ def floor_row(scenario: Scenario, params: Params) -> Row:
         times += [t.total_s for t in a.travel.values()]
         violations += len(a.verdict.violations)
     mean, p95 = _stats(times)
-    return Row("floor (each axis alone)", len(times), mean, p95, violations)
+    return Row(f"floor (each axis alone){_suffix(scenario)}", len(times), mean, p95, violations)
 
 
 def sumo_rows(scenario: Scenario, params: Params) -> list[Row]:
@@ -126,12 +132,18 @@ def solo_row(scenario: Scenario, params: Params) -> Row:
 
 
 def compare(scenario: Scenario, params: Params, *,
-            orders: Sequence[str] = ORDER_POLICIES, sumo: bool | None = None) -> list[Row]:
-    """One row per policy, the floor, solo, then SUMO's (``sumo``: None = if installed)."""
+            orders: Sequence[str] = ORDER_POLICIES, sumo: bool | None = None,
+            entry_rules: Sequence[str] | None = None) -> list[Row]:
+    """One row per policy and the floor for each entry rule (``entry_rules``, default the
+    scenario's own; the same arrivals re-admitted under each, ``with_entry_rule``), then
+    solo, then SUMO's (``sumo``: None = if installed)."""
     from signalfree.launch.sumo_baseline import available
 
-    rows = [policy_row(scenario, params, o) for o in orders] + [floor_row(scenario, params),
-                                                                 solo_row(scenario, params)]
+    rows = []
+    for rule in entry_rules or (scenario.entry_rule,):
+        sc = with_entry_rule(scenario, rule, params.road, params.body)
+        rows += [policy_row(sc, params, o) for o in orders] + [floor_row(sc, params)]
+    rows.append(solo_row(scenario, params))
     if sumo or (sumo is None and available()):
         rows += sumo_rows(scenario, params)
     return rows
@@ -143,6 +155,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_configuration(p)  # --params --scenario --set --vehicles --rate --seed --fleet
     p.add_argument("--orders", default=",".join(ORDER_POLICIES),
                    help="comma-separated crossing-order policies (default: %(default)s)")
+    p.add_argument("--entry-rules", metavar="RULES",
+                   help="comma-separated entry rules, each on the same arrivals (of "
+                        f"{', '.join(ENTRY_RULES)}; default: the scenario's own)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--sumo", action="store_true", default=None,
                        help="require the SUMO rows (default: add them if SUMO is installed)")
@@ -159,13 +174,19 @@ def command(args: argparse.Namespace) -> int:
     if bad or not orders:
         raise ConfigError(f"unknown crossing-order policy {', '.join(bad) or '(none)'}; "
                           f"choose from {', '.join(ORDER_POLICIES)}")
+    rules = [r.strip() for r in (args.entry_rules or "").split(",") if r.strip()] or None
+    bad = [r for r in rules or () if r not in ENTRY_RULES]
+    if bad:
+        raise ConfigError(f"unknown entry rule {', '.join(bad)}; choose from "
+                          f"{', '.join(ENTRY_RULES)}")
     if args.sumo:
         from signalfree.launch.sumo_baseline import find_binary
 
         find_binary("sumo")
         find_binary("netconvert")
     configuration = from_args(args)
-    rows = compare(configuration.scenario, configuration.params, orders=orders, sumo=args.sumo)
+    rows = compare(configuration.scenario, configuration.params, orders=orders, sumo=args.sumo,
+                   entry_rules=rules)
     if args.json:
         print(json.dumps([r.to_dict() for r in rows], indent=2))
     else:

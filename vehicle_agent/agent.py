@@ -54,11 +54,17 @@ from signalfree.common.messages import (
     decode_message,
 )
 from signalfree.common.params import Params
+from signalfree.common.scenario import ENTRY_RULE_PLAN
 from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.vehicle_agent.config import AgentConfig, AgentSpec
 from signalfree.vehicle_agent.controller import VehicleController
 from signalfree.vehicle_agent.mpc import LocalMpc
-from signalfree.vehicle_agent.neighbours import PredecessorTrack, build_bounds, entry_hold
+from signalfree.vehicle_agent.neighbours import (
+    PredecessorTrack,
+    build_bounds,
+    entry_hold,
+    entry_hold_plan,
+)
 
 log = logging.getLogger(__name__)
 
@@ -244,8 +250,11 @@ class AgentCore:
         leader = self._track(a.leader)
         if leader is not None:  # the plans that have reached it (itself on a perfect link)
             leader = leader.known_at(_LAST_FINITE_S)
-        t_entry = entry_hold(leader, self.spec.admit_s, self.spec.v0_mps, self.p,
-                             margin_s=self.spec.entry_margin_s)
+        if self.spec.entry_rule == ENTRY_RULE_PLAN:  # the MPC's own margin μ, no other
+            t_entry = entry_hold_plan(leader, self.spec.admit_s, self.spec.v0_mps, self.p)
+        else:
+            t_entry = entry_hold(leader, self.spec.admit_s, self.spec.v0_mps, self.p,
+                                 margin_s=self.spec.entry_margin_s)
         if t_entry is None:
             if not self.realtime:
                 return False

@@ -28,12 +28,14 @@ class AgentSpec:
     admit_s: float  # scheduled admission into the control zone [s] (the entry rule may hold it)
     v0_mps: float
     entry_margin_s: float = DEFAULT_ENTRY_MARGIN_S  # the scenario's margin over β(0) [s]
+    entry_rule: str = "delay"  # the scenario's: "plan" chooses neighbours.entry_hold_plan
 
     @classmethod
     def of(cls, scenario: Scenario, vid: str) -> AgentSpec:
         """The spec of the scenario's vehicle ``vid`` (KeyError if none), with its margin."""
         v = scenario.vehicle(vid)
-        return cls(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps, scenario.entry_margin_s)
+        return cls(v.vid, v.vtype, v.direction, v.admit_s, v.v0_mps, scenario.entry_margin_s,
+                   scenario.entry_rule)
 
 
 @dataclass(frozen=True)

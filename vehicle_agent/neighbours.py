@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from signalfree.common.fits import VelocityFit
+from signalfree.common.fits import VelocityFit, velocity_upper_fit
 from signalfree.common.messages import STATUS_EXIT, STATUS_SLACK, PlanMessage
 from signalfree.common.params import Params
 from signalfree.common.plant import VehicleState
@@ -347,3 +347,69 @@ def entry_hold(track: PredecessorTrack | None, t_sched_s: float, v0_mps: float,
         if track.vanished_at_s is not None:  # stopped where last seen, then gone
             return t if k * road.ds_m >= gap_m else max(t, track.vanished_at_s + track.hold_s)
         return None
+
+
+# -- the plan entry rule (entry_rule = "plan") ------------------------------------------------
+# Kept apart from entry_hold above: the paper's rule stays the default, this one is chosen by
+# the scenario's entry_rule (docs/models.md §5.8, "The plan entry rule").
+
+ENTRY_WITNESS_BRAKE_FRACTION = 0.5  # the witness brakes at this fraction of |a_min|
+
+
+def braking_witness(v0_mps: float, params: Params, *, brake_mps2: float | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(time after entry [s], speed [m/s]) at grid positions 0..N_p of a CAV that enters at
+    ``v0_mps`` and brakes at ``brake_mps2`` (default ``ENTRY_WITNESS_BRAKE_FRACTION``·|a_min|)
+    down to v_min: the plan that shows the rear-end constraint can be met from the entry."""
+    road = params.road
+    b = (ENTRY_WITNESS_BRAKE_FRACTION * abs(road.a_min_mps2) if brake_mps2 is None
+         else float(brake_mps2))
+    n = np.arange(road.horizon_steps + 1)
+    v = np.sqrt(np.maximum(v0_mps**2 - 2.0 * b * n * road.ds_m, road.v_min_mps**2))
+    v[0] = v0_mps
+    tau = np.concatenate(([0.0], np.cumsum(2.0 * road.ds_m / (v[:-1] + v[1:]))))
+    return tau, v
+
+
+def entry_hold_plan(track: PredecessorTrack | None, t_sched_s: float, v0_mps: float,
+                    params: Params, *, margin_s: float = 0.0, fit: VelocityFit | None = None,
+                    brake_mps2: float | None = None) -> float | None:
+    """The plan entry rule: the earliest t ≥ ``t_sched_s`` at which the MPC's rear-end
+    constraint (eqs. 5, 8, 22 with its f* and β) holds, with ``margin_s`` over the estimate
+    margin μ, at every grid position 0..N_p of a CAV entering at t with ``v0_mps`` and then
+    braking (:func:`braking_witness`), against its lane leader's trajectory as the plan
+    current at t gives it (applied times behind the leader, its prediction, eq. 24 beyond).
+
+    So the local problem of the first step has a feasible point, and the entry needs no fixed
+    headway: a leader that drives away lets its follower in as soon as the gap its own plan
+    promises is enough. None while the plan current at the candidate t is not known yet (call
+    again on the next plan: in deterministic mode the answer does not depend on scheduling).
+    No leader, or a leader that exited before its follower's horizon: no hold. The search
+    moves t forward to the least t the current plan allows and re-reads the plan current
+    there; t only grows and each round either ends or reads a newer plan, so it is bounded by
+    the leader's own plans.
+    """
+    if track is None:
+        return t_sched_s
+    if not track.plans:
+        return t_sched_s if track.finished else None
+    road = params.road
+    if fit is None:
+        fit = velocity_upper_fit(params.body.mass_kg, road.v_min_mps, road.v_max_mps)
+    tau, v_w = braking_witness(v0_mps, params, brake_mps2=brake_mps2)
+    f_star = np.asarray(fit(0.5 * params.body.mass_kg * v_w**2), dtype=float)
+    positions = np.arange(tau.size)
+    extra = params.solver.estimate_margin_s + margin_s
+    t = t_sched_s
+    while True:
+        if not track.ready_for(t):
+            return None
+        t_h, v_h, _ = track.times_at(positions, t)
+        ok = np.isfinite(t_h) & (positions <= road.exit_step)
+        if not ok.any():
+            return t
+        beta = np.maximum((f_star[ok] - v_h[ok]) / abs(road.a_min_mps2), road.t_delta_s)
+        need = float(np.max(t_h[ok] + beta + extra - tau[ok]))
+        if need <= t + _ENTRY_EPS_S:
+            return t
+        t = need
