@@ -23,6 +23,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from signalfree.launch.recorder import build_parser
 
     build_parser(p, metadata_json=False)
+    from signalfree.coordinator.ordering import DEFAULT_ORDER, ORDER_POLICIES
+
+    p.add_argument("--order", choices=ORDER_POLICIES, default=DEFAULT_ORDER,
+                   help="the coordinator's crossing-order policy, recorded in the log's params "
+                        "(give the coordinator's --order; default: %(default)s)")
     add_credentials_argument(p)
     add_config_arguments(p)
 
@@ -39,7 +44,7 @@ def recorder_config(args: argparse.Namespace, configuration):
     config = config_from_args(
         args, scenario=scenario_record(configuration.scenario, configuration.params),
         params=params_record(configuration.params, mode=args.mode,
-                             extra={"run_id": args.run_id}))
+                             extra={"run_id": args.run_id, "order": args.order}))
     return replace(config, security=node_security(args, RECORDER))
 
 

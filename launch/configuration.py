@@ -49,8 +49,8 @@ from typing import Any, Mapping, Sequence
 from signalfree.common.channel import ChannelParams
 from signalfree.common.errors import ConfigError, UnknownKeyError
 from signalfree.common.params import FORMULATIONS, Params
-from signalfree.common.scenario import (FLEETS, MAX_VEHICLES, TRAFFIC_DEFAULTS, Scenario,
-                                        generate, read_toml)
+from signalfree.common.scenario import (ENTRY_RULES, FLEETS, MAX_VEHICLES, TRAFFIC_DEFAULTS,
+                                        Scenario, generate, read_toml)
 from signalfree.launch.faults import Fault, parse_faults
 
 DEFAULT = "default"
@@ -59,7 +59,7 @@ CLI_SET = "cli --set"
 TRAFFIC_FLAGS: Mapping[str, tuple[str, str]] = {
     "vehicles": ("--vehicles", "n_vehicles"), "duration": ("--duration", "duration_s"),
     "rate": ("--rate", "rate_veh_h_lane"), "seed": ("--seed", "seed"),
-    "fleet": ("--fleet", "fleet")}
+    "fleet": ("--fleet", "fleet"), "entry_rule": ("--entry-rule", "entry_rule")}
 # channel flag (its dest) -> (its option string, the [network] key it sets)
 NETWORK_FLAGS: Mapping[str, tuple[str, str]] = {
     "network": ("--network", "preset"), "loss": ("--loss", "loss"),
@@ -140,6 +140,11 @@ def add_arguments(parser: argparse.ArgumentParser, *, traffic: bool = True,
         parser.add_argument("--seed", type=int, help=f"sampling seed (default {d['seed']})")
         parser.add_argument("--fleet", choices=FLEETS,
                             help=f"vehicle types (default {d['fleet']})")
+        parser.add_argument("--entry-rule", choices=ENTRY_RULES,
+                            help=f"when a CAV enters (default {d['entry_rule']}, the paper's "
+                                 "Assumption 3 headway; plan: as soon as its lane leader's "
+                                 "plan lets the MPC's rear-end constraint hold; "
+                                 "docs/models.md §5.8)")
 
 
 def from_args(args: argparse.Namespace, *, traffic: bool = True) -> Configuration:
@@ -160,6 +165,7 @@ def load(*, formulation: str = "corrected", params_file: str | Path | None = Non
          scenario_file: str | Path | None = None, settings: Sequence[str] = (),
          vehicles: int | None = None, rate: float | None = None, seed: int | None = None,
          fleet: str | None = None, duration: float | None = None,
+         entry_rule: str | None = None,
          traffic: bool = True, network: Mapping[str, Any] | None = None) -> Configuration:
     """The final configuration; see the module docstring for the precedence.
 
@@ -174,7 +180,7 @@ def load(*, formulation: str = "corrected", params_file: str | Path | None = Non
     """
     given = {name: value for name, value in
              (("vehicles", vehicles), ("duration", duration), ("rate", rate), ("seed", seed),
-              ("fleet", fleet))
+              ("fleet", fleet), ("entry_rule", entry_rule))
              if value is not None}
     if given and not traffic:
         raise TypeError("traffic flags given to load(traffic=False)")
@@ -325,7 +331,9 @@ def _parse_setting(text: str) -> dict[str, dict[str, Any]]:
 
 
 def _check_flag(flag: str, value: Any) -> Any:
-    if flag != "--fleet" and isinstance(value, bool):
+    if flag == "--entry-rule" and value not in ENTRY_RULES:
+        raise ConfigError(f"--entry-rule must be one of {', '.join(ENTRY_RULES)}, got {value!r}")
+    if flag not in ("--fleet", "--entry-rule") and isinstance(value, bool):
         raise ConfigError(f"{flag} must be a number, got {value!r}")
     if flag == "--vehicles" and not (isinstance(value, int) and 1 <= value <= MAX_VEHICLES):
         raise ConfigError(f"--vehicles must be an integer in [1, {MAX_VEHICLES}], got {value!r}")

@@ -554,6 +554,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
     stats["wall_s"] = time.perf_counter() - t_launch
     stats["relay_latency_s"] = watch.relay_latency_s
     summary = summarise_log(config.out, price(config.price_period))
+    summary["order"] = config.order  # the crossing-order policy (also in the log's params)
+    summary["entry_rule"] = config.scenario.entry_rule
     summary["run"] = {"run_id": config.run_id, "mode": mode, "log": str(config.out),
                       "wall_s": stats["wall_s"], "agent_exitcodes": stats.get("agent_exitcodes"),
                       "agent_processes": stats.get("agents"),

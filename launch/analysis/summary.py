@@ -120,6 +120,9 @@ def format_summary(s: Mapping[str, Any]) -> str:
              f"{_num(s['mean_entry_delay_s'], '.2f')} s + control zone "
              f"{_num(s['mean_control_zone_s'], '.2f')} s (arrival to exit, completed trips)",
              f"cost at {s['price_period']} prices:"]
+    if s.get("order") is not None:  # a run's summary says how the CAVs were ordered
+        lines.insert(1, f"crossing order: {s['order']}; entry rule: "
+                        f"{s.get('entry_rule') or '-'}")
     for vtype, row in s["by_type"].items():
         extra = (f" (SOC-corrected {_num(row['mean_cost_soc_corrected_pence'], '.2f')} p)"
                  if vtype == "shev" else "")
