@@ -263,6 +263,17 @@ def entry_gap_s(v_follower_mps: float, v_leader_mps: float, road: RoadParams, ma
     return beta + margin_s
 
 
+def entry_lane_margin_s(scenario: Scenario, params: Params) -> float:
+    """The margin over t_δ that the scenario's entry rule keeps between lane neighbours at
+    s = 0 [s]: the crossing-order policies' zone model schedules a lane with it
+    (``coordinator/ordering.py``). The paper's rule ("delay", "strict") keeps
+    ``entry_margin_s`` over β(0); the plan rule keeps the MPC's estimate margin μ over β
+    (``vehicle_agent/neighbours.entry_hold_plan``)."""
+    if scenario.entry_rule == ENTRY_RULE_PLAN:
+        return float(params.solver.estimate_margin_s)
+    return float(scenario.entry_margin_s)
+
+
 def entry_conflicts(vehicles: Sequence[VehicleSpec], road: RoadParams, body: BodyParams,
                     margin_s: float = DEFAULT_ENTRY_MARGIN_S) -> list[EntryConflict]:
     """Every breach of Assumptions 2 and 3 by the admission times of ``vehicles``.

@@ -140,6 +140,7 @@ class Coordinator:
                  emit_drop_events: bool = True, timer: TimerFactory = thread_timer,
                  order: str | OrderPolicy = DEFAULT_ORDER,
                  road: RoadParams | None = None,
+                 lane_margin_s: float | None = None,
                  plan_limits: PlanLimits | None = None,
                  drop_interval_s: float = DEFAULT_INTERVAL_S,
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -148,7 +149,8 @@ class Coordinator:
             raise ConfigError(f"vanish_grace_s must be a number >= 0, got {vanish_grace_s!r}")
         self._bus = bus
         self.keys = run_id if isinstance(run_id, RunKeys) else RunKeys(run_id)
-        policy = order if isinstance(order, OrderPolicy) else make_policy(order, road)
+        policy = (order if isinstance(order, OrderPolicy)
+                  else make_policy(order, road, lane_margin_s=lane_margin_s))
         self._book = ExchangeBook(roster, roster_tol_s=roster_tol_s, policy=policy,
                                   limits=plan_limits)
         self._grace = float(vanish_grace_s)
@@ -521,6 +523,9 @@ class CoordinatorConfig:
     allow_remote: bool = False  # the --allow-remote opt-in: an endpoint off 127.0.0.1
     order: str = DEFAULT_ORDER  # crossing-order policy, one of ORDER_POLICIES
     road: dict | None = None  # RoadParams as a dict (the policy's zone model); None: defaults
+    # the entry rule's margin over t_δ in a lane (common.scenario.entry_lane_margin_s), for the
+    # policy's zone model; None: the paper's rule's
+    lane_margin_s: float | None = None
     security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
     plan_limits: PlanLimits | None = None  # the road's limits for plan_check (None: no params)
 
@@ -585,6 +590,7 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
                              emit_drop_events=config.emit_drop_events,
                              order=config.order,
                              road=None if config.road is None else RoadParams(**config.road),
+                             lane_margin_s=config.lane_margin_s,
                              plan_limits=config.plan_limits) as coordinator:
                 # a signal ends the wait at once; ``stop`` (a caller's thread) within 0.5 s
                 while not signals.wait(0.5) and not stop.is_set():

@@ -83,9 +83,12 @@ class ZoneModel:
     lane_margin_s: float = 0.5  # [s] over t_δ between a CAV and its lane leader
 
     @classmethod
-    def of(cls, road: RoadParams) -> ZoneModel:
+    def of(cls, road: RoadParams, lane_margin_s: float | None = None) -> ZoneModel:
+        """The model of ``road``; ``lane_margin_s``: the entry rule's margin over t_δ
+        (``common.scenario.entry_lane_margin_s``; None: the paper's rule's 0.5 s)."""
+        extra = {} if lane_margin_s is None else {"lane_margin_s": float(lane_margin_s)}
         return cls(road.control_zone_m, road.merging_zone_m, road.v_max_mps, road.v_exit_mps,
-                   road.a_max_mps2, road.t_delta_s)
+                   road.a_max_mps2, road.t_delta_s, **extra)
 
     def earliest_entry_s(self, a: Arrival) -> float:
         """Earliest merging-zone entry: accelerate at a_max to v_max, then cruise [s]."""
@@ -164,12 +167,14 @@ class MinDelayPolicy(OrderPolicy):
         return best
 
 
-def make_policy(name: str, road: RoadParams | None = None, **options) -> OrderPolicy:
-    """The policy called ``name`` (one of ORDER_POLICIES); ConfigError otherwise."""
+def make_policy(name: str, road: RoadParams | None = None, *,
+                lane_margin_s: float | None = None, **options) -> OrderPolicy:
+    """The policy called ``name`` (one of ORDER_POLICIES); ConfigError otherwise.
+    ``lane_margin_s``: the entry rule's lane margin, for the zone model (:meth:`ZoneModel.of`)."""
     if name == ORDER_FIFO:
         return OrderPolicy()
     if name == ORDER_MINDELAY:
-        return MinDelayPolicy(ZoneModel.of(road or RoadParams()), **options)
+        return MinDelayPolicy(ZoneModel.of(road or RoadParams(), lane_margin_s), **options)
     raise ConfigError(f"unknown crossing-order policy {name!r}; choose one of "
                       f"{', '.join(ORDER_POLICIES)}")
 

@@ -36,6 +36,7 @@ def coordinator_config(args: argparse.Namespace, configuration):
 
     from signalfree.common.errors import ConfigError
     from signalfree.coordinator.ordering import make_policy
+    from signalfree.common.scenario import entry_lane_margin_s
 
     if args.realtime and make_policy(args.order).reorders:
         raise ConfigError(f"--order {args.order} reorders CAVs: it needs the deterministic "
@@ -43,6 +44,8 @@ def coordinator_config(args: argparse.Namespace, configuration):
     roster = None if args.realtime else tuple(configuration.scenario.roster())
     return CoordinatorConfig(endpoint=args.endpoint, run_id=args.run_id, roster=roster,
                              order=args.order, road=configuration.params.to_dict()["road"],
+                             lane_margin_s=entry_lane_margin_s(configuration.scenario,
+                                                               configuration.params),
                              allow_remote=args.allow_remote,
                              security=node_security(args, COORDINATOR),
                              plan_limits=PlanLimits.of(configuration.params))

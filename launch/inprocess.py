@@ -24,7 +24,7 @@ from signalfree.common.channel import ChannelParams
 from signalfree.common.keys import RunKeys
 from signalfree.common.messages import PlanMessage, decode_message
 from signalfree.common.params import Params
-from signalfree.common.scenario import Scenario
+from signalfree.common.scenario import Scenario, entry_lane_margin_s
 from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER, default_nodes
 from signalfree.coordinator.node import Coordinator
 from signalfree.coordinator.ordering import DEFAULT_ORDER, OrderPolicy
@@ -85,6 +85,7 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             recorder.start()
         coordinator = Coordinator(bus.node(COORDINATOR), keys, roster=scenario.roster(),
                                   order=order, road=params.road,
+                                  lane_margin_s=entry_lane_margin_s(scenario, params),
                                   plan_limits=PlanLimits.of(params))
         coordinator.start()
         agents = []

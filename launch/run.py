@@ -402,6 +402,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
     from signalfree.common.errors import SignalfreeError
     from signalfree.common.keys import RunKeys
+    from signalfree.common.scenario import entry_lane_margin_s
     from signalfree.common.zenoh_bus import NODE_CONNECT_RETRY_S, ZenohBus
     from signalfree.common.zenoh_config import client_config
     from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER
@@ -467,6 +468,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                           roster=roster, log_level="WARNING",
                                           order=config.order,
                                           road=params.to_dict()["road"],
+                                          lane_margin_s=entry_lane_margin_s(sc, params),
                                           security=security(COORDINATOR),
                                           plan_limits=PlanLimits.of(params))
             _start_coordinator(ctx, procs, coord_cfg, watch, keys)

@@ -25,6 +25,8 @@ def test_the_coordinator_node_takes_the_order_and_the_road():
     c = coordinator_config("--order", "mindelay", "--set", "road.t_delta_s=1.5")
     assert c.order == "mindelay" and c.roster is not None
     assert c.road["t_delta_s"] == 1.5  # the policy's zone model gets the run's road
+    assert c.lane_margin_s == 0.5  # and the lane margin of the paper's entry rule ...
+    assert coordinator_config("--entry-rule", "plan").lane_margin_s == 0.05  # ... or μ
 
 
 @pytest.mark.parametrize("argv,says", [
