@@ -7,7 +7,11 @@ signals when SUMO is installed (``launch/compare.py``). ``--seeds 1,2,3,4,5`` ad
 over those seeds of 20-CAV mixed scenarios. Deterministic in-process runs, so the numbers are
 the same on any machine; only the CPU column depends on the load.
 
-Run: ``python benchmarks/ordering.py [--seeds 1,2,3,4,5] [--json]``
+Each policy runs under both entry rules (``delay``, the paper's, and ``plan``,
+``docs/models.md`` §5.8) on the same arrivals; ``--only cpu`` times the order decision alone at
+1,200 veh/h/lane (2,000 arrivals, no MPC).
+
+Run: ``python benchmarks/ordering.py [--only 20|100|seeds|cpu] [--seeds 1,2,3,4,5] [--json]``
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import json
 
 from signalfree.common.params import Params
 from signalfree.common.scenario import generate, paper_default
+from signalfree.coordinator.ordering import ORDER_POLICIES
 from signalfree.launch.compare import Row, compare, format_table
 
 ENTRY_RULES_COMPARED = ("delay", "plan")  # the paper's entry rule, then the plan entry rule
@@ -35,10 +40,34 @@ def mean_row(rows: list[Row]) -> Row:
                avg("decision_cpu_p99_ms"))
 
 
+def decision_cpu_ms(order: str, rate_veh_h_lane: float, n: int = 2000, seed: int = 5,
+                    entry_rule: str = "plan") -> dict:
+    """CPU time of the order decision per arrival [ms] (p50, p99, max): the coordinator's
+    ``CrossingOrder`` fed ``n`` arrivals at ``rate_veh_h_lane`` in admission order, as the
+    roster releases them. No MPC runs: only the decision is timed (``process_time``)."""
+    import numpy as np
+
+    from signalfree.common.scenario import entry_lane_margin_s
+    from signalfree.coordinator.ordering import Arrival, CrossingOrder, make_policy
+
+    params = Params()
+    sc = generate(n, rate_veh_h_lane, seed=seed, road=params.road, body=params.body,
+                  entry_rule=entry_rule)
+    book = CrossingOrder(make_policy(order, params.road,
+                                     lane_margin_s=entry_lane_margin_s(sc, params)))
+    for v in sc.vehicles:
+        book.admit(Arrival(v.vid, v.direction, v.admit_s, v.v0_mps))
+        book.take_frozen()
+    cpu = np.asarray(book.decision_cpu_s) * 1e3
+    return {"order": order, "rate_veh_h_lane": rate_veh_h_lane, "arrivals": n,
+            "reordered": book.reordered, "p50_ms": float(np.percentile(cpu, 50)),
+            "p99_ms": float(np.percentile(cpu, 99)), "max_ms": float(cpu.max())}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--only", choices=("20", "100", "seeds"), help="one scenario only")
+    ap.add_argument("--only", choices=("20", "100", "seeds", "cpu"), help="one part only")
     ap.add_argument("--seeds", default="", help="comma-separated seeds of 20-CAV scenarios")
     args = ap.parse_args()
     params = Params()
@@ -68,6 +97,14 @@ def main() -> None:
         if not args.json:
             print(title)
             print(format_table(rows))
+    if args.only in (None, "cpu"):
+        cpu = [decision_cpu_ms(o, 1200.0) for o in ORDER_POLICIES]
+        out["order decision CPU per arrival, 1,200 veh/h/lane"] = cpu
+        if not args.json:
+            print("order decision CPU per arrival, 1,200 veh/h/lane, 2,000 arrivals")
+            for c in cpu:
+                print(f"  {c['order']:9} p50 {c['p50_ms']:.3f} ms  p99 {c['p99_ms']:.3f} ms  "
+                      f"max {c['max_ms']:.3f} ms  ({c['reordered']} reordered)")
     if args.json:
         print(json.dumps(out, indent=2))
 

@@ -138,7 +138,9 @@ class OrderPolicy:
     freeze_lead_s = math.inf  # FIFO: every CAV is final once admitted
 
     def insert(self, order: Sequence[Arrival], new: Arrival, lo: int,
-               earliest: dict[str, float]) -> int:
+               earliest: dict[str, float], frozen: int = 0) -> int:
+        """``frozen``: order[:frozen] is final (it never changes again: a policy may keep
+        what it computed over it)."""
         return len(order)
 
 
@@ -153,10 +155,25 @@ class MinDelayPolicy(OrderPolicy):
         self.model = model
         self.freeze_lead_s = float(freeze_lead_s)
         self.min_gain_s = float(min_gain_s)
+        # the zone state after the final prefix, extended as it grows: each decision then
+        # costs what the CAVs not yet final cost, not what the whole run does
+        self._final: tuple[object, int, dict | None] = (None, 0, None)  # (of order, n, state)
+
+    def _state_after(self, order: Sequence[Arrival], lo: int, earliest: dict[str, float],
+                     frozen: int) -> dict:
+        of, n, state = self._final
+        if of is not order or frozen < n:  # another book's order (held, so never mistaken)
+            n, state = 0, None
+        if frozen > n:
+            _, state = zone_schedule(order[n:frozen], earliest, self.model, state)
+            n = frozen
+        self._final = (order, n, state)
+        _, state = zone_schedule(order[n:lo], earliest, self.model, state)
+        return state
 
     def insert(self, order: Sequence[Arrival], new: Arrival, lo: int,
-               earliest: dict[str, float]) -> int:
-        _, state = zone_schedule(order[:lo], earliest, self.model)
+               earliest: dict[str, float], frozen: int = 0) -> int:
+        state = self._state_after(order, lo, earliest, min(frozen, lo))
         tail = list(order[lo:])
         fifo_cost, _ = zone_schedule(tail + [new], earliest, self.model, state)
         best, best_cost = len(order), fifo_cost - self.min_gain_s
@@ -232,7 +249,7 @@ class CrossingOrder:
                 break
         pos = len(self._order)
         if self.policy.reorders and lo < len(self._order):
-            pos = self.policy.insert(self._order, a, lo, self._earliest)
+            pos = self.policy.insert(self._order, a, lo, self._earliest, self._frozen)
             if not lo <= pos <= len(self._order):
                 raise ValueError(f"policy {self.policy.name} placed {a.vid} at {pos}, "
                                  f"outside {lo}..{len(self._order)}")

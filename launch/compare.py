@@ -204,14 +204,14 @@ def format_table(rows: Sequence[Row], floor: float | None = None) -> str:
     def f(x, spec=".2f"):
         return "-" if x is None else format(x, spec)
 
-    header = (f"{'':28} {'trips':>5} {'mean [s]':>9} {'p95 [s]':>8} {'gap to floor':>12} "
+    header = (f"{'':36} {'trips':>5} {'mean [s]':>9} {'p95 [s]':>8} {'gap to floor':>12} "
               f"{'control delay':>13} "
               f"{'violations':>10} {'reordered':>9} {'order CPU p99 [ms]':>18}")
     lines = [header]
     for r in rows:
         gap = None if floor is None or r.mean_s is None else r.mean_s - floor
         delay = None if solo is None or r.mean_s is None else r.mean_s - solo
-        lines.append(f"{r.name:28} {r.n:>5} {f(r.mean_s):>9} {f(r.p95_s):>8} "
+        lines.append(f"{r.name:36} {r.n:>5} {f(r.mean_s):>9} {f(r.p95_s):>8} "
                      f"{f(gap, '+.2f'):>12} {f(delay, '.2f'):>13} {f(r.violations, 'd'):>10} "
                      f"{f(r.reordered, 'd'):>9} {f(r.decision_cpu_p99_ms, '.3f'):>18}")
     return "\n".join(lines)

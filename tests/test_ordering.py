@@ -199,3 +199,21 @@ def test_run_takes_order_and_records_it(capsys) -> None:
     assert main(["run", "--order", "mindelay", "--realtime", "2", "--print-config"]) == 2
     assert "needs the deterministic mode" in capsys.readouterr().err
     assert main(["run", "--order", "best", "--print-config"]) == 2
+
+
+def test_mindelay_keeps_the_final_prefix_state_and_decides_as_from_scratch() -> None:
+    from signalfree.common.scenario import generate
+    from signalfree.coordinator.ordering import MinDelayPolicy, zone_schedule
+
+    class FromScratch(MinDelayPolicy):
+        def _state_after(self, order, lo, earliest, frozen):
+            return zone_schedule(order[:lo], earliest, self.model)[1]
+
+    sc = generate(400, 1200.0, seed=4, road=P.road, body=P.body)
+    orders = []
+    for policy in (make_policy("mindelay", P.road), FromScratch(make_policy("mindelay").model)):
+        book = CrossingOrder(policy)
+        for v in sc.vehicles:
+            book.admit(Arrival(v.vid, v.direction, v.admit_s, v.v0_mps))
+        orders.append((book.crossing_order(), book.reordered))
+    assert orders[0] == orders[1] and orders[0][1] > 0
