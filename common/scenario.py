@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import bisect
 import copy
+import dataclasses
 import json
 import math
 import tomllib
@@ -48,7 +49,8 @@ from signalfree.common.vocabulary import DIRECTIONS, VEHICLE_TYPES
 
 SCHEMA_VERSION = 1  # of Scenario.to_dict
 FLEETS = ("mixed", "cv", "shev", "bev")
-ENTRY_RULES = ("delay", "strict")
+ENTRY_RULE_PLAN = "plan"  # admit at arrival; the agent holds by its leader's plan (entry_hold_plan)
+ENTRY_RULES = ("delay", "strict", ENTRY_RULE_PLAN)
 DEFAULT_ENTRY_MARGIN_S = 0.5  # [s] margin added to β(0) between a CAV and its lane leader
 # the most CAVs one scenario may hold: ~35 h of arrivals at 700 veh/h on each of 4 lanes
 MAX_VEHICLES = 100_000
@@ -131,7 +133,7 @@ class Scenario:
     rate_veh_h_lane: float | None  # Poisson rate per lane [veh/h] (None: explicit, not given)
     fleet: str  # "mixed" | "cv" | "shev" | "bev"
     vehicles: tuple[VehicleSpec, ...]
-    entry_rule: str = "delay"  # "delay" | "strict" (see module docstring)
+    entry_rule: str = "delay"  # "delay" | "strict" | "plan" (see module docstring)
     entry_margin_s: float = DEFAULT_ENTRY_MARGIN_S  # margin over β(0) used by the rule [s]
     source: str = "generated"  # "generated" (sampled) | "explicit" (a given vehicle list)
     # [params] table of a scenario file, untouched: the caller builds Params.from_dict(...)
@@ -261,6 +263,17 @@ def entry_gap_s(v_follower_mps: float, v_leader_mps: float, road: RoadParams, ma
     return beta + margin_s
 
 
+def entry_lane_margin_s(scenario: Scenario, params: Params) -> float:
+    """The margin over t_δ that the scenario's entry rule keeps between lane neighbours at
+    s = 0 [s]: the crossing-order policies' zone model schedules a lane with it
+    (``coordinator/ordering.py``). The paper's rule ("delay", "strict") keeps
+    ``entry_margin_s`` over β(0); the plan rule keeps the MPC's estimate margin μ over β
+    (``vehicle_agent/neighbours.entry_hold_plan``)."""
+    if scenario.entry_rule == ENTRY_RULE_PLAN:
+        return float(params.solver.estimate_margin_s)
+    return float(scenario.entry_margin_s)
+
+
 def entry_conflicts(vehicles: Sequence[VehicleSpec], road: RoadParams, body: BodyParams,
                     margin_s: float = DEFAULT_ENTRY_MARGIN_S) -> list[EntryConflict]:
     """Every breach of Assumptions 2 and 3 by the admission times of ``vehicles``.
@@ -318,7 +331,7 @@ def _admit(arrivals: Sequence[_Arrival], road: RoadParams, body: BodyParams, rul
             a = arrivals[j]
             t = a.arrival_s
             leader = lane_last.get(a.direction)
-            if leader is not None:
+            if leader is not None and rule == "delay":
                 t = max(t, leader[0] + entry_gap_s(a.v0_mps, leader[1], road, body.mass_kg,
                                                    margin_s, fit))
             # Assumption 2: push past every earlier admission closer than the separation.
@@ -350,6 +363,20 @@ def _admit(arrivals: Sequence[_Arrival], road: RoadParams, body: BodyParams, rul
                 "(use entry_rule = 'delay' to delay these entries): "
                 + "; ".join(c.message for c in conflicts))
     return specs
+
+
+def with_entry_rule(scenario: Scenario, entry_rule: str, road: RoadParams | None = None,
+                    body: BodyParams | None = None) -> Scenario:
+    """The same arrivals (vids, types, directions, arrival times, speeds) admitted again under
+    ``entry_rule``, with the scenario's margin: to compare entry rules on the same traffic."""
+    _choice("entry_rule", entry_rule, ENTRY_RULES)
+    if entry_rule == scenario.entry_rule:
+        return scenario
+    arrivals = [_Arrival(v.arrival_s, v.v0_mps, v.direction, v.vtype, v.vid)
+                for v in scenario.vehicles]
+    specs = _admit(arrivals, road or RoadParams(), body or BodyParams(), entry_rule,
+                   scenario.entry_margin_s)
+    return dataclasses.replace(scenario, vehicles=specs, entry_rule=entry_rule)
 
 
 # ----------------------------------------------------------------------------- construction

@@ -83,9 +83,12 @@ class ZoneModel:
     lane_margin_s: float = 0.5  # [s] over t_δ between a CAV and its lane leader
 
     @classmethod
-    def of(cls, road: RoadParams) -> ZoneModel:
+    def of(cls, road: RoadParams, lane_margin_s: float | None = None) -> ZoneModel:
+        """The model of ``road``; ``lane_margin_s``: the entry rule's margin over t_δ
+        (``common.scenario.entry_lane_margin_s``; None: the paper's rule's 0.5 s)."""
+        extra = {} if lane_margin_s is None else {"lane_margin_s": float(lane_margin_s)}
         return cls(road.control_zone_m, road.merging_zone_m, road.v_max_mps, road.v_exit_mps,
-                   road.a_max_mps2, road.t_delta_s)
+                   road.a_max_mps2, road.t_delta_s, **extra)
 
     def earliest_entry_s(self, a: Arrival) -> float:
         """Earliest merging-zone entry: accelerate at a_max to v_max, then cruise [s]."""
@@ -135,7 +138,9 @@ class OrderPolicy:
     freeze_lead_s = math.inf  # FIFO: every CAV is final once admitted
 
     def insert(self, order: Sequence[Arrival], new: Arrival, lo: int,
-               earliest: dict[str, float]) -> int:
+               earliest: dict[str, float], frozen: int = 0) -> int:
+        """``frozen``: order[:frozen] is final (it never changes again: a policy may keep
+        what it computed over it)."""
         return len(order)
 
 
@@ -150,10 +155,25 @@ class MinDelayPolicy(OrderPolicy):
         self.model = model
         self.freeze_lead_s = float(freeze_lead_s)
         self.min_gain_s = float(min_gain_s)
+        # the zone state after the final prefix, extended as it grows: each decision then
+        # costs what the CAVs not yet final cost, not what the whole run does
+        self._final: tuple[object, int, dict | None] = (None, 0, None)  # (of order, n, state)
+
+    def _state_after(self, order: Sequence[Arrival], lo: int, earliest: dict[str, float],
+                     frozen: int) -> dict:
+        of, n, state = self._final
+        if of is not order or frozen < n:  # another book's order (held, so never mistaken)
+            n, state = 0, None
+        if frozen > n:
+            _, state = zone_schedule(order[n:frozen], earliest, self.model, state)
+            n = frozen
+        self._final = (order, n, state)
+        _, state = zone_schedule(order[n:lo], earliest, self.model, state)
+        return state
 
     def insert(self, order: Sequence[Arrival], new: Arrival, lo: int,
-               earliest: dict[str, float]) -> int:
-        _, state = zone_schedule(order[:lo], earliest, self.model)
+               earliest: dict[str, float], frozen: int = 0) -> int:
+        state = self._state_after(order, lo, earliest, min(frozen, lo))
         tail = list(order[lo:])
         fifo_cost, _ = zone_schedule(tail + [new], earliest, self.model, state)
         best, best_cost = len(order), fifo_cost - self.min_gain_s
@@ -164,12 +184,14 @@ class MinDelayPolicy(OrderPolicy):
         return best
 
 
-def make_policy(name: str, road: RoadParams | None = None, **options) -> OrderPolicy:
-    """The policy called ``name`` (one of ORDER_POLICIES); ConfigError otherwise."""
+def make_policy(name: str, road: RoadParams | None = None, *,
+                lane_margin_s: float | None = None, **options) -> OrderPolicy:
+    """The policy called ``name`` (one of ORDER_POLICIES); ConfigError otherwise.
+    ``lane_margin_s``: the entry rule's lane margin, for the zone model (:meth:`ZoneModel.of`)."""
     if name == ORDER_FIFO:
         return OrderPolicy()
     if name == ORDER_MINDELAY:
-        return MinDelayPolicy(ZoneModel.of(road or RoadParams()), **options)
+        return MinDelayPolicy(ZoneModel.of(road or RoadParams(), lane_margin_s), **options)
     raise ConfigError(f"unknown crossing-order policy {name!r}; choose one of "
                       f"{', '.join(ORDER_POLICIES)}")
 
@@ -227,7 +249,7 @@ class CrossingOrder:
                 break
         pos = len(self._order)
         if self.policy.reorders and lo < len(self._order):
-            pos = self.policy.insert(self._order, a, lo, self._earliest)
+            pos = self.policy.insert(self._order, a, lo, self._earliest, self._frozen)
             if not lo <= pos <= len(self._order):
                 raise ValueError(f"policy {self.policy.name} placed {a.vid} at {pos}, "
                                  f"outside {lo}..{len(self._order)}")

@@ -402,6 +402,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
 
     from signalfree.common.errors import SignalfreeError
     from signalfree.common.keys import RunKeys
+    from signalfree.common.scenario import entry_lane_margin_s
     from signalfree.common.zenoh_bus import NODE_CONNECT_RETRY_S, ZenohBus
     from signalfree.common.zenoh_config import client_config
     from signalfree.common.zenoh_security import COORDINATOR, LAUNCHER, RECORDER
@@ -467,6 +468,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                           roster=roster, log_level="WARNING",
                                           order=config.order,
                                           road=params.to_dict()["road"],
+                                          lane_margin_s=entry_lane_margin_s(sc, params),
                                           security=security(COORDINATOR),
                                           plan_limits=PlanLimits.of(params))
             _start_coordinator(ctx, procs, coord_cfg, watch, keys)
@@ -554,6 +556,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
     stats["wall_s"] = time.perf_counter() - t_launch
     stats["relay_latency_s"] = watch.relay_latency_s
     summary = summarise_log(config.out, price(config.price_period))
+    summary["order"] = config.order  # the crossing-order policy (also in the log's params)
+    summary["entry_rule"] = config.scenario.entry_rule
     summary["run"] = {"run_id": config.run_id, "mode": mode, "log": str(config.out),
                       "wall_s": stats["wall_s"], "agent_exitcodes": stats.get("agent_exitcodes"),
                       "agent_processes": stats.get("agents"),
