@@ -36,7 +36,8 @@ class Role(StrEnum):
 
 # (role) -> relative key expressions; "**" is the whole run.
 PUBLISH: dict[Role, tuple[str, ...]] = {
-    Role.VEHICLE: ("cav/{name}/announce", "cav/{name}/plan", "cav/{name}/event"),
+    Role.VEHICLE: ("cav/{name}/announce", "cav/{name}/plan", "cav/{name}/event",
+                   "cav/{name}/rejoin"),
     Role.COORDINATOR: ("cav/*/assign", "cav/*/relay", "coord/event"),
     Role.RECORDER: (),
     Role.OBSERVER: (),
@@ -51,7 +52,7 @@ TOKENS: dict[Role, tuple[str, ...]] = {
 }
 RECEIVE: dict[Role, tuple[str, ...]] = {
     Role.VEHICLE: ("cav/{name}/assign", "cav/{name}/relay"),
-    Role.COORDINATOR: ("cav/*/announce", "cav/*/plan"),
+    Role.COORDINATOR: ("cav/*/announce", "cav/*/plan", "cav/*/rejoin"),
     Role.RECORDER: ("**",),
     Role.OBSERVER: ("**",),
     Role.ROUTER: ("**",),

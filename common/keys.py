@@ -56,6 +56,10 @@ class RunKeys:
     def plan(self, vid: str) -> str:
         return f"{self.prefix}/cav/{vid}/plan"
 
+    def rejoin(self, vid: str) -> str:
+        """An agent's RejoinMessages to a restarted coordinator."""
+        return f"{self.prefix}/cav/{vid}/rejoin"
+
     def alive(self, vid: str) -> str:
         """Liveliness token of an agent."""
         return f"{self.prefix}/cav/{vid}/alive"
@@ -107,6 +111,9 @@ class RunKeys:
     def all_plans(self) -> str:
         return f"{self.prefix}/cav/*/plan"
 
+    def all_rejoins(self) -> str:
+        return f"{self.prefix}/cav/*/rejoin"
+
     def all_relays(self) -> str:
         return f"{self.prefix}/cav/*/relay"
 
@@ -145,7 +152,7 @@ class ParsedKey:
     kind: str | None
 
 
-CAV_KINDS = ("announce", "plan", "alive", "assign", "relay", "event")
+CAV_KINDS = ("announce", "plan", "alive", "assign", "relay", "event", "rejoin")
 _NODE_KINDS = {("coord", "event"): "event", ("coord", "alive"): "coordinator_alive",
                ("recorder", "alive"): "recorder_alive"}
 

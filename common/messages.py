@@ -219,9 +219,51 @@ class EventMessage(_Message):
         return hash((self.event, self.vid, self.t, self.source))
 
 
+@dataclass(frozen=True)
+class RejoinMessage(_Message):
+    """Agent → a restarted coordinator: who this CAV is and one information set it holds.
+
+    Sent when the coordinator's liveliness token comes back after it went (a restart), in
+    ``parts`` messages numbered ``part`` = 0, 1, ...: part 0 carries the CAV's own plans
+    (``source`` = ``vid``), each later part the plans of one predecessor it was relayed
+    (``source``: h, q, p or one inherited from a vanished CAV), byte for byte as received, so
+    the coordinator can rebuild its books and recover recently exited CAVs the exchange rule
+    still names. The identity fields repeat in every part (each part stands alone).
+    ``order`` is None for a CAV not yet assigned (then ``leader`` .. ``opposite`` are None).
+    """
+
+    KIND: ClassVar[str] = "rejoin"
+    vid: str
+    vtype: str
+    direction: str
+    t: float  # admission time t_i(0) [s], as announced
+    v: float  # speed at admission [m/s], as announced
+    pid: int
+    order: int | None  # the crossing order it was assigned; None: not assigned yet
+    leader: str | None
+    lateral: str | None
+    opposite: str | None
+    inherited: tuple[tuple[str, str], ...]  # (role, vid) taken over from vanished predecessors
+    part: int  # 0 .. parts-1
+    parts: int
+    source: str  # whose plans ``plans`` are (``vid`` itself in part 0)
+    plans: tuple[bytes, ...]  # that CAV's plans in k order, as published
+    vanished: bool = False  # ``source`` is known to have vanished
+
+    def __post_init__(self) -> None:
+        _validate_common(self.vid, self.direction, self.vtype)
+        _validate_common(self.source)
+        if self.order is not None and self.order < 1:
+            raise ValueError("order starts at 1")
+        if not 0 <= self.part < self.parts:
+            raise ValueError(f"part {self.part} of {self.parts}")
+        if (self.part == 0) != (self.source == self.vid):
+            raise ValueError("part 0, and only part 0, carries the CAV's own plans")
+
+
 MESSAGE_TYPES: dict[str, type[_Message]] = {
     cls.KIND: cls for cls in (AnnounceMessage, AssignMessage, ReassignMessage, PlanMessage,
-                             EventMessage)}
+                             EventMessage, RejoinMessage)}
 for _cls in MESSAGE_TYPES.values():
     _cls.FIELDS = tuple(f.name for f in dataclasses.fields(_cls))
 

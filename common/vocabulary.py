@@ -60,6 +60,8 @@ class EventName(StrEnum):
     ENTRY_UNCHECKED = "entry_unchecked"  # agent, real time: entered before the rule could check
     SAFE_STATE = "safe_state"  # agent: a predecessor's plan went stale; bounds on its envelope
     RECOVERED = "recovered"  # agent: every predecessor plan it depends on is fresh again
+    COORDINATOR_LOST = "coordinator_lost"  # agent: the coordinator's liveliness token went
+    REJOINED = "rejoined"  # coordinator (restarted): a CAV's books rebuilt from its rejoin
 
 
 class DropReason(StrEnum):

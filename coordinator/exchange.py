@@ -53,6 +53,21 @@ assigned only once every roster CAV with an earlier t has announced; assignments
 in t order, however the announcements interleave in wall-clock time. Without a roster
 (real-time mode) a CAV is assigned on receipt, which in real time is sim-time order.
 
+Rebuild (a restarted coordinator, issue 11). A new book starts empty; each live agent sends a
+rejoin (``RejoinMessage``, in parts): its announcement, its assignment, its own plans, and the
+plans it holds of each source (h, q, p, and those inherited from a vanished CAV), byte for
+byte. From these the book restores every CAV with its crossing order (``rejoin``), including
+recently exited or vanished ones that only a dependent's cache still holds, and remembers what
+each dependent has of each source. Once a dependent's parts are all in, it is sent what it
+lacks (the plans published while no coordinator relayed), then relayed as usual. In roster
+mode the cursor does not move past a roster CAV that is neither rebuilt nor known to have
+finished (``finished``: the CAVs the launcher saw end before the restart), so no new CAV is
+assigned before the ones ahead of it are back in the books; a finished CAV no cache holds is
+counted as assigned (so orders stay unique and increasing) and is not named again. Reordering
+policies are not rebuilt (the order book is not in the rejoins). Nothing is forgotten during
+the rebuild (``rebuilding`` until ``end_rebuild``): an exited CAV's full plans may come from
+its own rejoin before the dependent that lacks them has rejoined.
+
 Use::
 
     book = ExchangeBook(roster=[("v1", 0.0), ("v2", 1.3)])
@@ -74,7 +89,7 @@ from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
-from signalfree.common.errors import ConfigError
+from signalfree.common.errors import ConfigError, MessageError
 from signalfree.common.messages import (
     STATUS_EXIT,
     AnnounceMessage,
@@ -82,6 +97,7 @@ from signalfree.common.messages import (
     EventMessage,
     PlanMessage,
     ReassignMessage,
+    RejoinMessage,
 )
 from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.coordinator.ordering import (
@@ -179,6 +195,19 @@ class VanishDecision:
     inherited: tuple[tuple[str, str], ...] = ()
 
 
+@dataclass(frozen=True)
+class RejoinDecision:
+    """What one part of a CAV's rejoin leads to (a restarted coordinator's rebuild)."""
+
+    vid: str
+    relays: tuple[tuple[str, bytes], ...] = ()  # (target, payload): what a dependent lacks
+    assigned: tuple[AssignMessage, ...] = ()  # assignments this releases (roster mode)
+    restored: tuple[str, ...] = ()  # CAVs this part restored or extended (itself, a source)
+    complete: bool = False  # the CAV's last part: its rejoin is done
+    dropped: str | None = None
+    detail: str = ""
+
+
 @dataclass
 class _Cav:
     announce: AnnounceMessage
@@ -192,6 +221,7 @@ class _Cav:
     n_plans: int = 0
     exited: bool = False
     vanished: bool = False
+    extra: list[str] = field(default_factory=list)  # rejoin: sources inherited from vanished
 
 
 class ExchangeBook:
@@ -204,7 +234,8 @@ class ExchangeBook:
 
     def __init__(self, roster: Sequence[tuple[str, float]] | None = None, *,
                  roster_tol_s: float = 1e-6, policy: OrderPolicy | None = None,
-                 limits: PlanLimits | None = None) -> None:
+                 limits: PlanLimits | None = None, finished: Sequence[str] = (),
+                 rebuilding: bool = False) -> None:
         policy = policy or OrderPolicy()
         if policy.reorders and roster is None:
             raise ConfigError(f"crossing-order policy {policy.name!r} reorders CAVs: it needs "
@@ -230,6 +261,16 @@ class ExchangeBook:
         self._cursor = 0  # roster index of the next CAV to assign
         self._skipped: set[str] = set()  # roster vids that vanished before announcing
         self.notes: dict[str, int] = {}  # NOTE_* -> count
+        # A restarted coordinator's rebuild (module docstring, "Rebuild"): the roster CAVs
+        # known to have finished before the restart, what each rejoined dependent holds of
+        # each source, the parts seen of each rejoin, and the rejoins complete.
+        self._finished_hint = frozenset(finished)
+        self._rebuilding = rebuilding  # nothing is forgotten until end_rebuild()
+        self._have: dict[tuple[str, str], int] = {}  # (dependent, source) -> entries it has
+        self._parts: dict[str, set[int]] = {}
+        self._n_parts: dict[str, int] = {}
+        self._complete: set[str] = set()
+        self._walk = (-1, 0)  # (roster index, order) of the last assigned CAV the cursor passed
         if roster is not None:
             self._roster = self._check_roster(roster)
             self._roster_t = dict(self._roster)
@@ -245,14 +286,19 @@ class ExchangeBook:
     def _collect(self) -> None:
         """Forget every finished CAV that no direction names as its last any more (module
         docstring, "Forgetting"). Called first by each method that changes the book."""
-        if not self._finished or self._crossing is not None:
+        if not self._finished or self._crossing is not None or self._rebuilding:
             return
         named = set(self._last.values())
+        # a rebuild: a set is kept until every rejoining dependent has had what it lacks
+        named.update(x for (dep, x) in self._have if dep not in self._complete)
         for vid in [v for v in self._finished if v not in named]:
             self._finished.discard(vid)
             cav = self._cavs.pop(vid)
             self._order.pop(vid, None)
-            for pred in cav.preds or ():  # a predecessor still held no longer relays to it
+            if self._have:
+                for key in [key for key in self._have if vid in key]:
+                    del self._have[key]
+            for pred in [*(cav.preds or ()), *cav.extra]:  # a predecessor held no longer relays
                 held = self._cavs.get(pred)
                 if held is not None and vid in held.dependents:
                     held.dependents.remove(vid)
@@ -379,9 +425,27 @@ class ExchangeBook:
                 self._cursor += 1
                 continue
             if vid not in self._cavs:
+                if vid in self._gone:  # rebuilt, then forgotten
+                    self._cursor += 1
+                    continue
+                if vid in self._finished_hint:  # finished before a restart, known to nobody
+                    index, order = self._walk
+                    self._n_assigned = max(self._n_assigned, order + self._cursor - index)
+                    self._walk = (self._cursor, self._n_assigned)
+                    self._cursor += 1
+                    continue
                 break
+            cav = self._cavs[vid]
+            if cav.assign is not None:  # rebuilt from its rejoin or a cache
+                if not (vid in self._complete or cav.exited or cav.vanished
+                        or vid in self._finished_hint):
+                    break  # alive, known only from a cache: wait for its own rejoin
+                self._walk = (self._cursor, cav.assign.order)
+                self._cursor += 1
+                continue
             if self._crossing is None:
                 out.append(self._assign(vid))
+                self._walk = (self._cursor, self._n_assigned)
             else:
                 a = self._cavs[vid].announce
                 self._crossing.admit(Arrival(vid, a.direction, a.t, a.v))
@@ -434,6 +498,10 @@ class ExchangeBook:
         cav.preds = preds
         for x in self.sources(vid):
             self._cavs[x].dependents.append(vid)
+            if self._parts or self._rebuilding:  # after a restart: sent I_x as it is now
+                self._have[(vid, x)] = len(self._cavs[x].history)
+        if self._parts or self._rebuilding:
+            self._complete.add(vid)
         self._last[assign.direction] = vid
         self._last_t, self._last_vid = cav.announce.t, vid
         if cav.exited or cav.vanished:  # vanished while it waited for the roster
@@ -565,7 +633,24 @@ class ExchangeBook:
         left = plan.status == STATUS_EXIT
         if left:
             self.mark_exit(vid)
-        return RelayDecision(vid, k, targets=tuple(cav.dependents), left=left, notes=notes)
+        return RelayDecision(vid, k, targets=self._relay_targets(vid, cav), left=left,
+                             notes=notes)
+
+    def _relay_targets(self, vid: str, cav: _Cav) -> tuple[str, ...]:
+        """The dependents a new entry of I_vid goes to now: all of them, except a rejoined
+        dependent that still lacks earlier entries (it gets them in order, as a tail)."""
+        if not self._have:
+            return tuple(cav.dependents)
+        n = len(cav.history)
+        out = []
+        for dep in cav.dependents:
+            held = self._have.get((dep, vid))
+            if held is not None:
+                if dep not in self._complete or held != n - 1:
+                    continue
+                self._have[(dep, vid)] = n
+            out.append(dep)
+        return tuple(out)
 
     def mark_exit(self, vid: str) -> bool:
         """Record that ``vid`` left (past L+S). True if this is news."""
@@ -627,6 +712,186 @@ class ExchangeBook:
             return None
         self._skipped.add(vid)
         return self._release()
+
+    # -- rebuild (a restarted coordinator) ------------------------------------------------
+    def rejoin(self, msg: RejoinMessage) -> RejoinDecision:
+        """Take one part of a CAV's rejoin into the books (module docstring, "Rebuild").
+
+        Part 0 restores the CAV itself (its announcement, assignment and own plans); every
+        part restores or extends the information set of its ``source`` and records what the
+        CAV holds of it. Once every part is in, the CAV is sent, as relays, what it lacks of
+        each source's set, and from then on is relayed as any dependent.
+        """
+        self._collect()
+        vid = msg.vid
+        if vid in self._gone:
+            return RejoinDecision(vid, dropped=DROP_AFTER_EXIT, detail="already forgotten")
+        if msg.order is None:  # announced, not assigned: its announcement again
+            self._parts[vid], self._n_parts[vid] = {0}, 1
+            self._complete.add(vid)
+            if vid in self._cavs:
+                return RejoinDecision(vid, complete=True)
+            d = self.announce(AnnounceMessage(vid, msg.vtype, msg.direction, msg.t, msg.v,
+                                              msg.pid))
+            return RejoinDecision(vid, assigned=d.assigned, complete=True, dropped=d.dropped,
+                                  detail=d.detail)
+        restored: list[str] = []
+        if msg.part in self._parts.get(vid, ()):  # again (a publisher's cache): the newer wins
+            if msg.part == 0:
+                self._absorb(self._cavs[vid], vid, msg.plans)
+                restored.append(vid)
+            else:
+                held = self._have.get((vid, msg.source), 0)
+                if self._rejoin_source(msg):
+                    restored.append(msg.source)
+                self._have[(vid, msg.source)] = max(held, self._have[(vid, msg.source)])
+        elif msg.part == 0:
+            self._rejoin_self(msg)
+            restored.append(vid)
+        elif self._rejoin_source(msg):
+            restored.append(msg.source)
+        self._parts.setdefault(vid, set()).add(msg.part)
+        self._n_parts[vid] = max(msg.parts, self._n_parts.get(vid, 0))
+        relays: list[tuple[str, bytes]] = []
+        complete = len(self._parts[vid]) >= msg.parts and 0 in self._parts[vid]
+        if complete:
+            self._complete.add(vid)
+        self._link()
+        for x in restored:
+            relays.extend(self._tails(x))
+        if complete:
+            for x in self._sources_of(vid):
+                relays.extend(self._tails(x, only=vid))
+        assigned = self._release() if self._roster is not None else ()
+        return RejoinDecision(vid, relays=tuple(relays), assigned=assigned,
+                              restored=tuple(restored), complete=complete)
+
+    def end_rebuild(self) -> None:
+        """Every live CAV has rejoined (or the wait for them is over): forget again what no
+        future CAV can need. Until then a finished CAV is kept, as a dependent that has not
+        rejoined yet may lack part of its plans."""
+        self._rebuilding = False
+
+    def rejoined(self, vid: str) -> bool:
+        """Whether ``vid``'s rejoin is complete."""
+        return vid in self._complete
+
+    def _rejoin_self(self, msg: RejoinMessage) -> None:
+        vid = msg.vid
+        announce = AnnounceMessage(vid, msg.vtype, msg.direction, msg.t, msg.v, msg.pid)
+        cav = self._cavs.get(vid)
+        if cav is None:
+            cav = self._cavs[vid] = _Cav(announce)
+        cav.announce = announce  # the real one, where a cache had only made one up
+        cav.assign = AssignMessage(vid=vid, order=msg.order, direction=msg.direction, t=msg.t,
+                                   leader=msg.leader, lateral=msg.lateral,
+                                   opposite=msg.opposite)
+        cav.preds = Predecessors(msg.leader, msg.lateral, msg.opposite)
+        cav.extra = [v for _, v in msg.inherited if v not in cav.preds]
+        self._absorb(cav, vid, msg.plans)
+        self._restore_order(vid, msg.order, msg.direction)
+        for x in self._sources_of(vid):  # what it holds is told by its later parts
+            self._have.setdefault((vid, x), 0)
+
+    def _rejoin_source(self, msg: RejoinMessage) -> bool:
+        """One cached information set; True if it restored or extended that CAV."""
+        x = msg.source
+        self._have[(msg.vid, x)] = len(msg.plans) + (1 if msg.vanished else 0)
+        if x in self._gone:
+            return False
+        cav = self._cavs.get(x)
+        if cav is None:
+            first = self._first_plan(msg.plans)
+            if first is None:
+                return False
+            cav = self._cavs[x] = _Cav(
+                AnnounceMessage(x, first.vtype, first.direction, first.t, first.v, first.pid),
+                assign=AssignMessage(vid=x, order=first.order, direction=first.direction,
+                                     t=first.t, leader=None, lateral=None, opposite=None),
+                preds=Predecessors(None, None, None))
+            self._restore_order(x, first.order, first.direction)
+        grew = self._absorb(cav, x, msg.plans)
+        if msg.vanished and not cav.vanished and not cav.exited:
+            cav.vanished = True
+            self._finish(x)
+            cav.history.append(EventMessage(
+                event=EventName.VANISHED, vid=x, t=cav.last_t if cav.last_t is not None
+                else cav.announce.t, source=SOURCE,
+                detail={"k": cav.last_k, "plans": cav.n_plans, "announced": True,
+                        "assigned": True, "order": cav.assign.order,
+                        "direction": cav.announce.direction, "rebuilt": True}).encode())
+            grew = True
+        return grew
+
+    @staticmethod
+    def _first_plan(payloads) -> PlanMessage | None:
+        try:
+            return PlanMessage.decode(payloads[0]) if payloads else None
+        except MessageError:
+            return None
+
+    def _absorb(self, cav: _Cav, vid: str, payloads) -> bool:
+        """Take the longer of the known and the given history of ``vid`` (both prefixes of
+        the same plans); True if it grew."""
+        if len(payloads) <= cav.n_plans:
+            return False
+        plans = []
+        for i, payload in enumerate(payloads):
+            try:
+                plan = PlanMessage.decode(payload)
+            except MessageError:
+                break
+            if plan.vid != vid or plan.k != i:
+                break
+            plans.append((payload, plan))
+        if len(plans) <= cav.n_plans:
+            return False
+        cav.history = [bytes(p) for p, _ in plans]
+        last = plans[-1][1]
+        cav.last_k, cav.last_t, cav.last_plan, cav.n_plans = last.k, last.t, last, len(plans)
+        if last.status == STATUS_EXIT and not cav.exited:
+            cav.exited = True
+            self._finish(vid)
+        return True
+
+    def _restore_order(self, vid: str, order: int, direction: str) -> None:
+        self._order[vid] = order
+        self._n_assigned = max(self._n_assigned, order)
+        last = self._last.get(direction)
+        if last is None or self._order.get(last, -1) < order:
+            self._last[direction] = vid
+        if self._last_vid is None or self._order.get(self._last_vid, -1) < order:
+            self._last_t, self._last_vid = self._cavs[vid].announce.t, vid
+
+    def _sources_of(self, vid: str) -> list[str]:
+        cav = self._cavs.get(vid)
+        if cav is None or cav.preds is None:
+            return []
+        return [*cav.preds, *cav.extra]
+
+    def _link(self) -> None:
+        """Every rejoined CAV is a dependent of each of its sources the book holds."""
+        for vid in self._parts:
+            for x in self._sources_of(vid):
+                src = self._cavs.get(x)
+                if src is not None and vid not in src.dependents:
+                    src.dependents.append(vid)
+                    src.dependents.sort(key=lambda v: self._order.get(v, 0))
+
+    def _tails(self, x: str, only: str | None = None) -> list[tuple[str, bytes]]:
+        """What each complete rejoined dependent of ``x`` lacks of I_x, in order."""
+        cav = self._cavs.get(x)
+        if cav is None:
+            return []
+        out = []
+        for dep in cav.dependents:
+            if (only is not None and dep != only) or dep not in self._complete:
+                continue
+            held = self._have.get((dep, x))
+            if held is not None and held < len(cav.history):
+                out.extend((dep, p) for p in cav.history[held:])
+                self._have[(dep, x)] = len(cav.history)
+        return out
 
     # -- misc ---------------------------------------------------------------------------
     def _note(self, note: str) -> None:

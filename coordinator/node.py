@@ -45,6 +45,7 @@ from signalfree.common.messages import (
     AssignMessage,
     EventMessage,
     PlanMessage,
+    RejoinMessage,
     decode_message,
 )
 from signalfree.common.params import RoadParams
@@ -75,6 +76,9 @@ DROP_KEY_MISMATCH = DropReason.KEY_MISMATCH
 DROP_INTERNAL = DropReason.INTERNAL
 
 _LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+REBUILD_TIMEOUT_S = 5.0  # [s wall] a restarted coordinator waits this long for the rejoins
+MAX_EARLY_PLANS = 1000  # plans of one CAV kept while its rejoin is awaited
 
 
 class PendingCall(Protocol):
@@ -142,7 +146,9 @@ class Coordinator:
                  road: RoadParams | None = None,
                  plan_limits: PlanLimits | None = None,
                  drop_interval_s: float = DEFAULT_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 restarted: bool = False, finished: Sequence[str] = (),
+                 rebuild_timeout_s: float = REBUILD_TIMEOUT_S) -> None:
         if not (isinstance(vanish_grace_s, (int, float)) and math.isfinite(vanish_grace_s)
                 and vanish_grace_s >= 0):
             raise ConfigError(f"vanish_grace_s must be a number >= 0, got {vanish_grace_s!r}")
@@ -150,7 +156,16 @@ class Coordinator:
         self.keys = run_id if isinstance(run_id, RunKeys) else RunKeys(run_id)
         policy = order if isinstance(order, OrderPolicy) else make_policy(order, road)
         self._book = ExchangeBook(roster, roster_tol_s=roster_tol_s, policy=policy,
-                                  limits=plan_limits)
+                                  limits=plan_limits, finished=finished,
+                                  rebuilding=restarted)
+        # A restart (module docstring, "Restart"): plans of a live CAV that has not rejoined
+        # yet wait for its rejoin; in real-time mode new announcements wait for the rebuild.
+        self._restarted = restarted
+        self._rebuild_timeout_s = float(rebuild_timeout_s)
+        self._early_plans: dict[str, list[tuple[str, bytes]]] = {}
+        self._held_announces: list[tuple[str, bytes]] = []
+        self._rebuilt = not restarted
+        self._rebuild_timer: PendingCall | None = None
         self._grace = float(vanish_grace_s)
         self._emit_drops = emit_drop_events
         self._tally = DropTally(drop_interval_s, clock)
@@ -167,6 +182,7 @@ class Coordinator:
         self._sim_now = 0.0  # latest sim time seen in an accepted message [s]
         self._dropped: dict[str, int] = {}
         self._events: dict[str, int] = {}
+        self._announced: set[str] = set()
         self._n = {"announces": 0, "plans": 0, "assigned": 0, "relayed": 0, "publish_failed": 0}
 
     # -- life cycle ---------------------------------------------------------------------
@@ -185,8 +201,14 @@ class Coordinator:
                                                      self._guard(self._on_announce), too_big))
             self._handles.append(self._bus.subscribe(k.all_plans(), self._guard(self._on_plan),
                                                      too_big))
+            self._handles.append(self._bus.subscribe(k.all_rejoins(),
+                                                     self._guard(self._on_rejoin), too_big))
             self._handles.append(self._bus.watch_liveliness(
                 k.all_alive(), self._guard(self._on_alive), self._guard(self._on_gone)))
+            if self._restarted:  # the rebuild waits for the live CAVs, at most this long
+                with self._lock:
+                    self._rebuild_timer = self._timer(self._rebuild_timeout_s,
+                                                      self._guard(self._rebuild_timed_out))
             # Last: whoever sees this token knows every subscription above is in place.
             self._token = self._bus.liveliness_token(k.coordinator_alive())
         except BaseException:
@@ -206,6 +228,9 @@ class Coordinator:
             self._closed = True
             timers = list(self._timers.values())
             self._timers.clear()
+            if self._rebuild_timer is not None:
+                timers.append(self._rebuild_timer)
+                self._rebuild_timer = None
         for timer in timers:
             timer.cancel()
         self._flush()
@@ -308,6 +333,21 @@ class Coordinator:
         with self._lock:
             if self._closed:
                 return
+            self._announced.add(msg.vid)
+            if not self._rebuilt:
+                # after a restart: taken once every live CAV is back in the books, so that
+                # its predecessors are the right ones; a publisher's cache may also replay
+                # the announcement of a CAV that then rejoins (dropped then)
+                self._held_announces.append((key, payload))
+                return
+        if self._held_announces:
+            self._release_held()
+        self._announce(key, msg)
+
+    def _announce(self, key: str, msg: AnnounceMessage) -> None:
+        with self._lock:
+            if self._closed:
+                return
             decision = self._book.announce(msg)
             if decision.dropped is not None:
                 log.warning("dropped announcement of %s: %s (%s)", msg.vid, decision.dropped,
@@ -336,25 +376,116 @@ class Coordinator:
         with self._lock:
             if self._closed:
                 return
-            decision = self._book.record_plan(plan, payload)
-            if decision.dropped is not None:
-                log.warning("dropped plan %s k=%d: %s (%s)", plan.vid, plan.k, decision.dropped,
-                            decision.detail)
-                self._drop(key, plan.vid, decision.dropped, decision.detail, plan.t)
-            else:
-                self._sim_now = max(self._sim_now, plan.t)
-                if decision.notes:
-                    log.warning("plan %s k=%d: %s", plan.vid, plan.k, ", ".join(decision.notes))
-                for target in decision.targets:
-                    self._relay(target, payload)
-                if decision.left:
-                    self._drop_events(self._tally.flush())  # before the recorder may stop
-                    timer = self._timers.pop(plan.vid, None)
-                    if timer is not None:
-                        timer.cancel()
-                    self._event(EventMessage(event=EventName.LEFT, vid=plan.vid, t=plan.t,
-                                             source=SOURCE, detail={"k": plan.k}))
+            if self._awaits_rejoin(plan.vid):
+                self._early_plans.setdefault(plan.vid, []).append((key, payload))
+                return
+            if self._restarted and self._book.rejoined(plan.vid):
+                history = self._book.history(plan.vid)
+                if plan.k < len(history) and history[plan.k] == payload:
+                    return  # published while its rejoin was made: already in the books
+            self._record_plan(key, plan, payload)
         self._flush()
+
+    def _awaits_rejoin(self, vid: str) -> bool:
+        """After a restart: a plan of a live CAV the books have not rebuilt yet waits for its
+        rejoin (its rejoin and its new plans come on two keys, in either order)."""
+        return (self._restarted and not self._book.rejoined(vid)
+                and len(self._early_plans.get(vid, ())) < MAX_EARLY_PLANS)
+
+    def _record_plan(self, key: str, plan: PlanMessage, payload: bytes) -> None:
+        """Under the lock: a plan into the books, and its relays."""
+        decision = self._book.record_plan(plan, payload)
+        if decision.dropped is not None:
+            log.warning("dropped plan %s k=%d: %s (%s)", plan.vid, plan.k, decision.dropped,
+                        decision.detail)
+            self._drop(key, plan.vid, decision.dropped, decision.detail, plan.t)
+        else:
+            self._sim_now = max(self._sim_now, plan.t)
+            if decision.notes:
+                log.warning("plan %s k=%d: %s", plan.vid, plan.k, ", ".join(decision.notes))
+            for target in decision.targets:
+                self._relay(target, payload)
+            if decision.left:
+                self._drop_events(self._tally.flush())  # before the recorder may stop
+                timer = self._timers.pop(plan.vid, None)
+                if timer is not None:
+                    timer.cancel()
+                self._event(EventMessage(event=EventName.LEFT, vid=plan.vid, t=plan.t,
+                                         source=SOURCE, detail={"k": plan.k}))
+
+    def _on_rejoin(self, key: str, payload: bytes) -> None:
+        msg = self._decode(key, payload, RejoinMessage)
+        if msg is None:
+            return
+        with self._lock:
+            if self._closed:
+                return
+            decision = self._book.rejoin(msg)
+            if decision.dropped is not None:
+                log.warning("dropped rejoin part %d of %s: %s (%s)", msg.part, msg.vid,
+                            decision.dropped, decision.detail)
+                self._drop(key, msg.vid, decision.dropped, decision.detail, msg.t)
+            else:
+                for target, relayed in decision.relays:
+                    self._relay(target, relayed)
+                for assign in decision.assigned:
+                    self._send_assign(assign, replay=True)
+                if decision.complete:
+                    sent = {}
+                    for target, _ in decision.relays:
+                        sent[target] = sent.get(target, 0) + 1
+                    log.warning("%s rejoined: order %s, %d part(s)", msg.vid, msg.order,
+                                msg.parts)
+                    # the answer: its assignment again (the agent waits for it before it
+                    # ends, if it has exited while no coordinator was there)
+                    self._publish(self.keys.assign(msg.vid),
+                                  self._book.assignment(msg.vid).encode())
+                    last = self._book.last_sim_time(msg.vid)
+                    self._event(EventMessage(
+                        event=EventName.REJOINED, vid=msg.vid,
+                        t=msg.t if last is None else last, source=SOURCE,
+                        detail={"order": msg.order, "parts": msg.parts, "relayed": sent}))
+                    for early_key, early in self._early_plans.pop(msg.vid, []):
+                        plan = PlanMessage.decode(early)
+                        if plan.k >= len(self._book.history(msg.vid)):  # else in the rejoin
+                            self._record_plan(early_key, plan, early)
+                    self._check_rebuilt()
+            release = self._rebuilt and bool(self._held_announces)
+        self._flush()
+        if release:
+            self._release_held()
+
+    def _check_rebuilt(self) -> None:
+        """Under the lock: the rebuild is done once every live CAV has rejoined or announced."""
+        if self._rebuilt:
+            return
+        if all(self._book.rejoined(v) for v in self._alive):
+            self._end_rebuild()
+
+    def _end_rebuild(self) -> None:
+        self._rebuilt = True
+        self._book.end_rebuild()
+        if self._rebuild_timer is not None:
+            self._rebuild_timer.cancel()
+            self._rebuild_timer = None
+
+    def _rebuild_timed_out(self) -> None:
+        with self._lock:
+            if self._closed or self._rebuilt:
+                return
+            waiting = sorted(v for v in self._alive if not self._book.rejoined(v))
+            log.warning("rebuild: no rejoin from %s within %.1f s; going on without",
+                        ", ".join(waiting), self._rebuild_timeout_s)
+            self._end_rebuild()
+        self._release_held()
+
+    def _release_held(self) -> None:
+        """Process the announcements held during the rebuild, in receipt order."""
+        with self._lock:
+            held, self._held_announces = self._held_announces, []
+            held = [(k, p) for k, p in held if not self._book.rejoined(vid_of(k) or "")]
+        for key, payload in held:
+            self._announce(key, AnnounceMessage.decode(payload))
 
     def _on_alive(self, key: str) -> None:
         vid = vid_of(key)
@@ -375,6 +506,10 @@ class Coordinator:
             if self._closed:
                 return
             self._alive.discard(vid)
+            if not self._rebuilt:
+                self._check_rebuilt()
+                if self._rebuilt and self._held_announces:  # the one it waited for is gone
+                    self._rebuild_timer = self._timer(0.0, self._guard(self._release_held))
             if self._grace > 0:
                 if vid not in self._timers:
                     vanish = self._guard(self._vanish)
@@ -523,6 +658,10 @@ class CoordinatorConfig:
     road: dict | None = None  # RoadParams as a dict (the policy's zone model); None: defaults
     security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
     plan_limits: PlanLimits | None = None  # the road's limits for plan_check (None: no params)
+    # a restart (docs/coordinator.md, "Restart"): rebuild the books from the agents' rejoins;
+    # ``finished``: the CAVs the launcher saw end before it
+    restarted: bool = False
+    finished: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.order not in ORDER_POLICIES:
@@ -585,7 +724,9 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
                              emit_drop_events=config.emit_drop_events,
                              order=config.order,
                              road=None if config.road is None else RoadParams(**config.road),
-                             plan_limits=config.plan_limits) as coordinator:
+                             plan_limits=config.plan_limits,
+                             restarted=config.restarted,
+                             finished=config.finished) as coordinator:
                 # a signal ends the wait at once; ``stop`` (a caller's thread) within 0.5 s
                 while not signals.wait(0.5) and not stop.is_set():
                     pass

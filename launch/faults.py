@@ -6,8 +6,10 @@ A fault is ``{kind = "kill", target = "v03", at_s = 42.0}``: the CAV ``target`` 
 its liveliness token goes). ``target = "recorder"`` or ``"router"`` kills that node once the
 run's sim time (the latest plan time the launcher has seen) reaches ``at_s``; the launcher
 restarts it unless ``restart = false`` (``launch/restarts.py``; the default for nodes is true).
-The coordinator is not a target yet (refused, exit 2). ``restart`` must be false for a CAV (a
-dead CAV is not restarted).
+``target = "coordinator"`` kills -9 the coordinator at that time; the launcher restarts it
+(``launch/node_supervisor.py``: its third crash is not restarted, exit code 3) and the
+restarted coordinator rebuilds its books from the agents (``docs/coordinator.md``,
+"Restart"). ``restart`` must be false for a CAV (a dead CAV is not restarted).
 
 A fault at a time the target is not on the road (before its admission, after its exit) is
 skipped with a logged warning when it comes due, as the issue asks; a target that is not in
@@ -29,7 +31,8 @@ from signalfree.common.errors import ConfigError, UnknownKeyError
 
 FAULT_KINDS = ("kill",)
 NODE_TARGETS = ("coordinator", "recorder", "router")
-SUPPORTED_NODE_TARGETS = ("recorder", "router")  # launch/restarts.py
+# launch/restarts.py (recorder, router), launch/node_supervisor.py (coordinator)
+SUPPORTED_NODE_TARGETS = ("coordinator", "recorder", "router")
 _FAULT_KEYS = ("kind", "target", "at_s", "restart")
 
 

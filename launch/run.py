@@ -15,7 +15,10 @@ fleet) deterministically and writes one MCAP log. The pieces:
    tokens and data probes; after 30 s: one line, exit code 3); the recorder, the coordinator
    and this process use router 0, the agents the others, round-robin.
 3. The recorder, then the coordinator are started, each waited for through its liveliness
-   token, never a sleep. Then the agents are started over the run, each shortly before its
+   token, never a sleep. The coordinator runs under a ``NodeSupervisor``
+   (``launch/node_supervisor.py``): restarted when it crashes (or a ``[[fault]]`` kills it),
+   given up at its third crash (exit code 3). Every node dies with this process
+   (``launch/parent_death.py``). Then the agents are started over the run, each shortly before its
    CAV is admitted, and reaped once it has left (``launch/supervisor.py`` has the start
    trigger of each time mode): only the CAVs in the control zone and a small lead have a
    process at any time, so hours of traffic run in flat memory. An agent announces itself
@@ -125,7 +128,8 @@ class RunConfig:
     kill_after: dict = field(default_factory=dict)
     kill_recorder_at_plans: int | None = None
     # The channel on every CAV's relayed plans (common.channel.ChannelParams; None: perfect)
-    # and the scenario's faults (launch.faults.Fault: kill a CAV at its own sim time).
+    # and the scenario's faults (launch.faults.Fault: kill a CAV at its own sim time, or the
+    # coordinator at the run's sim time, restarted unless the fault says restart = false).
     network: object | None = None
     faults: tuple = ()
     recorder_flush_interval_s: float = 1.0  # [s wall] RecorderConfig.flush_interval_s
@@ -176,6 +180,9 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     price(args.price)  # an unknown period is a ConfigError now, not after the run
     from signalfree.launch.mesh import check_router_count
 
+    if args.order != "fifo" and any(f.target == "coordinator" for f in configuration.faults):
+        raise ConfigError(f"a [[fault]] on the coordinator needs --order fifo: a restarted "
+                          f"coordinator does not rebuild the {args.order} order book")
     if args.order != "fifo" and args.realtime is not None:
         raise ConfigError(f"--order {args.order} reorders CAVs: it needs the deterministic "
                           "mode (no --realtime)")
@@ -273,11 +280,18 @@ def command(args: argparse.Namespace) -> int:
         print(json.dumps(summary, sort_keys=True))
     else:
         print(format_summary(summary))
+        for r in (summary.get("run") or {}).get("restarts") or ():
+            print(f"restarted: the {r['node']} after crash {r['crash']} (exit code "
+                  f"{r['exitcode']}{', a fault' if r['injected'] else ''}), back "
+                  f"{r['restarted_wall_s'] - r['crash_wall_s']:.2f} s after it was seen")
         agents = (summary.get("run") or {}).get("agent_processes")
         if agents:
             print(f"agent processes: peak {agents['live_peak']} alive at once, mean "
                   f"{agents['live_mean']:.1f} over the wall time ({agents['agents']} CAVs)")
         print(f"log: {config.out}")
+    failure = (summary.get("run") or {}).get("node_failure")
+    if failure:
+        print(f"NodeFailure: {failure}", file=sys.stderr)
     return code
 
 
@@ -294,19 +308,30 @@ def _exit(name: str, code: int) -> None:
 
 
 def _agent_target(cfg) -> None:
+    from signalfree.launch.parent_death import die_with_parent
     from signalfree.vehicle_agent.agent import main as agent_main
+
+    die_with_parent()
 
     _exit(cfg.spec.vid, agent_main(cfg))
 
 
 def _coordinator_target(cfg) -> None:
     from signalfree.coordinator.node import main as coordinator_main
+    from signalfree.launch.parent_death import die_with_parent
+
+    die_with_parent()
 
     _exit("coordinator", coordinator_main(cfg))
 
 
 def _recorder_target(cfg) -> None:
+    import signal
+
+    from signalfree.launch.parent_death import die_with_parent
     from signalfree.launch.recorder import main as recorder_main
+
+    die_with_parent(signal.SIGTERM)  # it closes the log on SIGTERM
 
     sys.stdout = open(os.devnull, "w")  # its status lines would mix with the run's output
     _exit("recorder", recorder_main(cfg))
@@ -319,6 +344,8 @@ class _Watch:
     def __init__(self, *, measure_relay: bool = False) -> None:
         self.cond = threading.Condition()
         self.alive: set[str] = set()
+        self.appeared: dict[str, int] = {}  # key -> times its token appeared (restarts)
+        self.on_gone = None  # called with a key whose token went, outside the lock
         self.plans = 0
         self.exits = 0  # exit plans seen
         self.exited: set[str] = set()  # CAVs whose exit plan was seen
@@ -331,12 +358,15 @@ class _Watch:
     def token(self, key: str) -> None:
         with self.cond:
             self.alive.add(key)
+            self.appeared[key] = self.appeared.get(key, 0) + 1
             self.cond.notify_all()
 
     def gone(self, key: str) -> None:
         with self.cond:
             self.alive.discard(key)
             self.cond.notify_all()
+        if self.on_gone is not None:
+            self.on_gone(key)
 
     def plan(self, key: str, payload: bytes) -> None:
         """A plan: only its stamp (vid, k, t, status) is decoded; the launcher never uses the
@@ -386,11 +416,15 @@ def main(config: RunConfig) -> tuple[dict, int]:
     for name in BLAS_ENV:  # before numpy is imported by the fork server
         os.environ[name] = "1"
     os.environ["SIGNALFREE_PREWARM_PARAMS"] = json.dumps(config.params.to_dict())
+    from signalfree.launch.parent_death import LAUNCHER_PID_ENV
+
+    os.environ[LAUNCHER_PID_ENV] = str(os.getpid())  # the fork server dies with this process
     ctx = mp.get_context("forkserver")
     # preloaded in the server: cvxpy and the built MPCs, and the zenoh module (imported only:
     # no session exists in the server, each child opens its own after the fork)
     # and, last, gc.freeze(): what the server holds is never collected in a child
-    ctx.set_forkserver_preload(["signalfree.vehicle_agent.prewarm",
+    ctx.set_forkserver_preload(["signalfree.launch.parent_death",
+                                "signalfree.vehicle_agent.prewarm",
                                 "signalfree.vehicle_agent.agent", "signalfree.common.zenoh_bus",
                                 "signalfree.coordinator.node", "signalfree.launch.recorder",
                                 "signalfree.launch.gc_freeze"])
@@ -422,6 +456,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
     progress = None
     supervisor = None
     recorders = node_faults = None
+    nodes: list = []
     code = 0
     import tempfile
 
@@ -460,7 +495,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                            keys.recorder_alive(), start_lock=mesh.lock)
             if not recorders.start():
                 raise SignalfreeError("the recorder did not become ready")
-            node_faults = NodeFaults(config.faults, watch, recorders, mesh)
+            node_faults = NodeFaults([f for f in config.faults if f.target != "coordinator"],
+                                     watch, recorders, mesh)
             # the coordinator first: agents start over the run and announce once it is up
             roster = None if config.realtime else tuple(sc.roster())
             coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
@@ -469,7 +505,12 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                           road=params.to_dict()["road"],
                                           security=security(COORDINATOR),
                                           plan_limits=PlanLimits.of(params))
-            _start_coordinator(ctx, procs, coord_cfg, watch, keys)
+            coordinator = _coordinator_supervisor(ctx, procs, coord_cfg, watch, keys,
+                                                  lambda: supervisor, mesh.lock)
+            nodes = [coordinator]
+            coordinator.start()
+            if keys.coordinator_alive() not in watch.alive:
+                raise SignalfreeError("the coordinator did not become ready")
             # real time: sim time 0 a little after now, so the first agents are up by then
             epoch = time.time() + START_MARGIN_WALL_S if config.realtime else 0.0
             params_dict = params.to_dict()
@@ -501,6 +542,9 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                          lead_s=_start_lead_s(config),
                                          realtime=config.realtime, wall_epoch_s=epoch)
             watch.on_stamp = supervisor.observe
+            coordinator_faults = _NodeFaults(config, {"coordinator": coordinator}, watch)
+            watch.on_gone = lambda key: supervisor.poke() \
+                if key == keys.coordinator_alive() else None
             if config.progress:
                 progress = _progress_bar(n * (params.road.exit_step + 1))
             killer = None
@@ -509,21 +553,29 @@ def main(config: RunConfig) -> tuple[dict, int]:
                     "killed_recorder", _kill_recorder_once_logged(
                         watch, recorders.process, config.out, n,
                         config.kill_recorder_at_plans, config.timeout_s)))
-            hung = _supervise_agents(supervisor, watch, progress, config.timeout_s,
-                                     config.observer)
+            hung, gave_up = _supervise_agents(supervisor, watch, progress, config.timeout_s,
+                                              config.observer, nodes, coordinator_faults)
+            for node in nodes:
+                node.stop()
+            stats["nodes"] = [node.to_dict() for node in nodes]
+            stats["coordinator_faults"] = coordinator_faults.injected
+            if gave_up is not None:
+                code = 3
+                stats["node_failure"] = gave_up
             if killer is not None:
                 killer.join(config.timeout_s)
             stats["agents"] = supervisor.stats()
             if hung:
                 code = 3
-                log.error("agents still running at the timeout: %s", hung)
+                if gave_up is None:
+                    log.error("agents still running at the timeout: %s", hung)
             failed = {v: c for v, c in supervisor.exitcodes.items() if c != 0}
             failed.update({v: None for v in hung})
             stats["agent_exitcodes"] = failed
             # the recorder stops by itself once every CAV's end is recorded: its exit plan, or
             # the coordinator's "vanished" event; the wait is only a safety net
             node_faults.stop()
-            ended = recorders.finish(0.0 if hung else RECORDER_END_TIMEOUT_S)
+            ended = recorders.finish(0.0 if hung or gave_up else RECORDER_END_TIMEOUT_S)
             stats["recorder_terminated"] = not ended
             if not ended:
                 log.error("the recorder had not recorded every CAV's end; stopping it")
@@ -539,6 +591,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 node_faults.stop()
             if progress is not None:
                 progress.close()
+            for node in nodes:
+                node.stop()
             if supervisor is not None:  # agents still running after an error or the timeout
                 procs.update(supervisor.running())
             for name, p in procs.items():
@@ -560,7 +614,11 @@ def main(config: RunConfig) -> tuple[dict, int]:
                       "secure": stats["secure"],
                       "recorder": None if recorders is None else recorders.report(),
                       "router_restarts": mesh.restarts,
-                      "node_faults": stats.get("node_faults", [])}
+                      "node_faults": stats.get("node_faults", [])
+                      + stats.get("coordinator_faults", []),
+                      "restarts": [r for node in stats.get("nodes", ())
+                                   for r in node["restarts"]],
+                      "node_failure": stats.get("node_failure")}
     summary["_stats"] = stats
     vehicle_faults = config.kill_after or any(not f.on_node for f in config.faults)
     if code == 0:
@@ -591,13 +649,22 @@ def _agent_endpoints(mesh, scenario) -> dict[str, str]:
     order over the routers other than the hub (``mesh.agent_router``)."""
     return {v.vid: mesh.agent_endpoint(i) for i, v in enumerate(scenario.vehicles)}
 def _supervise_agents(supervisor, watch: _Watch, progress, timeout_s: float,
-                      observer=None) -> list[str]:
-    """Start and reap the agents (``launch/supervisor.py``) until every CAV is done or
-    ``timeout_s`` [s wall] has passed; return the vids still running then. Woken when a start
-    may be due or a CAV has left, with the supervisor's own poll interval as a safety net."""
+                      observer=None, nodes=(), node_faults=None) -> tuple[list[str], str | None]:
+    """Start and reap the agents (``launch/supervisor.py``) and supervise the nodes
+    (``launch/node_supervisor.py``, with the scenario's node faults) until every CAV is done,
+    a node has crashed for good, or ``timeout_s`` [s wall] has passed. Returns the vids still
+    running then and the line that says why a node was given up (None if none was). Woken
+    when a start may be due, a CAV has left or the coordinator's token went, with the
+    supervisor's own poll interval as a safety net."""
     deadline = time.monotonic() + timeout_s
     seen = 0
     while True:
+        if node_faults is not None:
+            node_faults.inject()
+        for node in nodes:
+            node.poll()
+            if node.gave_up:
+                return sorted(supervisor.running()), node.reason
         supervisor.start_due()
         supervisor.reap()
         if observer is not None:
@@ -610,10 +677,93 @@ def _supervise_agents(supervisor, watch: _Watch, progress, timeout_s: float,
                 progress.set_postfix_str(_progress_note(supervisor), refresh=False)
                 seen = plans
         if supervisor.finished:
-            return []
+            return [], None
         if time.monotonic() >= deadline:
-            return sorted(supervisor.running())
-        supervisor.wait(min(supervisor.wake_in_s(), max(0.0, deadline - time.monotonic())))
+            return sorted(supervisor.running()), None
+        wake = supervisor.wake_in_s()
+        if node_faults is not None and node_faults.pending:
+            wake = min(wake, FAULT_POLL_S)
+        supervisor.wait(min(wake, max(0.0, deadline - time.monotonic())))
+
+
+FAULT_POLL_S = 0.02  # [s wall] how often a node fault that is not due yet is looked at
+
+
+class _NodeFaults:
+    """The scenario's coordinator faults (``launch/faults.py``), injected from the launcher's
+    loop when the run's sim time (the latest plan time the launcher has seen, as for the
+    recorder's and the router's faults, ``launch/restarts.py``) reaches their ``at_s``."""
+
+    def __init__(self, config: RunConfig, nodes: dict, watch: _Watch) -> None:
+        self._pending = sorted((f for f in config.faults if f.target in nodes),
+                               key=lambda f: f.at_s)
+        self._nodes = nodes
+        self._watch = watch
+        self._killed: dict[str, int] = {}  # node -> the attempt (process number) last killed
+        self.injected: list[dict] = []
+
+    @property
+    def pending(self) -> bool:
+        return bool(self._pending)
+
+    def _now_s(self) -> float:
+        with self._watch.cond:
+            return self._watch.t_max
+
+    def inject(self) -> None:
+        while self._pending:
+            now = self._now_s()
+            fault = self._pending[0]
+            if now < fault.at_s:
+                return
+            node = self._nodes[fault.target]
+            if self._killed.get(fault.target) == node.attempt or node.gave_up:
+                return  # the last kill is not handled yet: this one waits for the restart
+            self._pending.pop(0)
+            self._killed[fault.target] = node.attempt
+            node.restart = fault.restart
+            if not node.kill(injected=True):
+                log.warning("fault on the %s at %.3f s skipped: it is not running",
+                            fault.target, fault.at_s)
+            self.injected.append({"target": fault.target, "at_s": fault.at_s, "run_s": now})
+
+
+def _coordinator_supervisor(ctx, procs: dict, coord_cfg, watch: _Watch, keys, agents,
+                            start_lock):
+    """The coordinator's :class:`NodeSupervisor`: each start forks it with the same
+    configuration; a restart adds ``restarted`` and the CAVs ``agents()`` (the
+    AgentSupervisor, once there) has seen finish; ready when its token (re)appears."""
+    import dataclasses
+
+    from signalfree.launch.node_supervisor import NodeSupervisor
+
+    key = keys.coordinator_alive()
+    appeared = {}
+
+    def start(attempt: int):
+        cfg = coord_cfg
+        if attempt:
+            # the new token must come after the old one has gone, or an agent could see no
+            # change (a token that stays) and never rejoin
+            if not watch.wait(lambda: key not in watch.alive, 10.0):
+                log.warning("the crashed coordinator's token is still there after 10 s")
+            sup = agents()
+            cfg = dataclasses.replace(coord_cfg, restarted=True,
+                                      finished=() if sup is None else sup.finished_vids())
+        with watch.cond:
+            appeared["n"] = watch.appeared.get(key, 0)
+        proc = ctx.Process(target=_coordinator_target, args=(cfg,), name="coordinator")
+        with start_lock:  # not while a router is down (launch/restarts.py)
+            proc.start()
+        procs["coordinator"] = proc
+        return proc
+
+    def ready(proc) -> bool:
+        return watch.wait(lambda: watch.appeared.get(key, 0) > appeared["n"]
+                          or not proc.is_alive(), 30.0) and proc.is_alive()
+
+    # a reordering policy's order book is not rebuilt from the rejoins: no restart then
+    return NodeSupervisor("coordinator", start, ready=ready, restart=coord_cfg.order == "fifo")
 
 
 def _start_lead_s(config: RunConfig) -> float:
@@ -719,17 +869,6 @@ def _kill_process(proc, name: str) -> dict:
     if note is not None:
         log.warning("kill -9 %s: %s", name, note)
     return {"killed": killed, "exitcode": proc.exitcode, "note": note}
-
-
-def _start_coordinator(ctx, procs: dict, coord_cfg, watch: _Watch, keys) -> None:
-    """Fork the coordinator and wait for its liveliness token (readiness)."""
-    from signalfree.common.errors import SignalfreeError
-
-    procs["coordinator"] = ctx.Process(target=_coordinator_target, args=(coord_cfg,),
-                                       name="coordinator")
-    procs["coordinator"].start()
-    if not watch.wait(lambda: keys.coordinator_alive() in watch.alive, 30.0):
-        raise SignalfreeError("the coordinator did not become ready")
 
 
 def _start_foxglove(bus, keys, config: RunConfig):

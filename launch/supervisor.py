@@ -96,6 +96,7 @@ class AgentSupervisor:
         self.served = 0  # exit plans seen
         self.first_admit_s: float | None = None
         self.last_exit_t_s: float | None = None
+        self._poked = False
         self._peak = 0
         self._area = 0.0  # ∫ live processes d(wall time)
         self._t0 = self._mono()
@@ -121,10 +122,19 @@ class AgentSupervisor:
                     self._changed.notify_all()
 
     def wait(self, timeout_s: float) -> None:
-        """Block until a start may be due or a CAV has left, or ``timeout_s`` [s wall]."""
+        """Block until a start may be due, a CAV has left or :meth:`poke` was called, or
+        ``timeout_s`` [s wall]."""
         with self._changed:
-            if not self._left and not (self._pending and self._due(self._pending[0][1])):
+            if not self._left and not self._poked \
+                    and not (self._pending and self._due(self._pending[0][1])):
                 self._changed.wait(timeout_s)
+            self._poked = False
+
+    def poke(self) -> None:
+        """Wake :meth:`wait` now (a node's token went: the launcher's loop looks at it)."""
+        with self._changed:
+            self._poked = True
+            self._changed.notify_all()
 
     # -- from the launcher's loop ---------------------------------------------------------
     def _due(self, t_admit: float) -> bool:
@@ -193,6 +203,13 @@ class AgentSupervisor:
         """Every CAV started and every process reaped."""
         with self._lock:
             return not self._pending and not self._procs
+
+    def finished_vids(self) -> tuple[str, ...]:
+        """The CAVs whose exit plan was seen or whose process has ended, in roster order of
+        start (what a restarted coordinator is told: ``CoordinatorConfig.finished``)."""
+        with self._lock:
+            done = set(self.exitcodes) | self._left
+            return tuple(v for v in self.started_at_s if v in done)
 
     def running(self) -> dict[str, AgentProcess]:
         with self._lock:

@@ -17,6 +17,7 @@ from signalfree.common.messages import (
     EventMessage,
     PlanMessage,
     ReassignMessage,
+    RejoinMessage,
     decode_message,
     message_fields,
 )
@@ -35,7 +36,20 @@ EVENT = EventMessage(event="vanished", vid="v02", t=4.5, source="coordinator",
                      detail={"k": 12, "plans": 13, "assigned": True})
 REASSIGN = ReassignMessage(vid="v03", order=4, direction="E", t=4.0, leader=None,
                            lateral="v05", opposite=None, policy="mindelay")
-SAMPLES = [ANNOUNCE, ASSIGN, REASSIGN, PLAN, EXIT, EVENT]
+REJOIN = RejoinMessage(vid="v03", vtype="cv", direction="E", t=2.5, v=9.0, pid=77, order=3,
+                       leader=None, lateral="v02", opposite="v01",
+                       inherited=(("lateral", "v00"),), part=1, parts=3, source="v02",
+                       plans=(PLAN.encode(), EXIT.encode()), vanished=False)
+SAMPLES = [ANNOUNCE, ASSIGN, REASSIGN, PLAN, EXIT, EVENT, REJOIN]
+
+
+def test_a_rejoin_carries_its_own_plans_in_part_0_only() -> None:
+    with pytest.raises(ValueError, match="part 0"):
+        dataclasses.replace(REJOIN, part=0)
+    with pytest.raises(ValueError, match="part 0"):
+        dataclasses.replace(REJOIN, source="v03")
+    with pytest.raises(ValueError, match="part 3 of 3"):
+        dataclasses.replace(REJOIN, part=3)
 
 
 def raw(msg) -> dict:

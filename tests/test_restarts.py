@@ -76,7 +76,6 @@ def test_node_faults_parse_with_restart_true_by_default():
 
 
 @pytest.mark.parametrize("entry, message", [
-    ({"target": "coordinator"}, "not supported yet"),
     ({"target": "recorder", "restart": "yes"}, "restart must be true or false"),
     ({"target": "v1", "restart": True}, "restart must be false for a vehicle"),
 ])

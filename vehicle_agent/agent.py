@@ -51,6 +51,7 @@ from signalfree.common.messages import (
     EventMessage,
     PlanMessage,
     ReassignMessage,
+    RejoinMessage,
     decode_message,
 )
 from signalfree.common.params import Params
@@ -99,6 +100,9 @@ class AgentCore:
         # predecessors inherited from a vanished one (its h, q, p): vid -> role for this CAV
         self.inherited: dict[str, str] = {}
         self.safe_state_steps = 0  # steps planned with at least one stale predecessor
+        self.published: list[bytes] = []  # its own plans as published, for a rejoin
+        self.rejoins = 0  # rejoins sent (a restarted coordinator)
+        self.rejoin_acks = 0  # its assignment re-sent: a restarted coordinator has its rejoin
 
     # -- bus --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -121,6 +125,53 @@ class AgentCore:
         s = self.spec
         self.bus.publish(self.keys.announce(s.vid), AnnounceMessage(
             s.vid, s.vtype, s.direction, s.admit_s, s.v0_mps, self.pid).encode())
+
+    def rejoin_messages(self) -> list[RejoinMessage]:
+        """The parts of this CAV's rejoin for a restarted coordinator: its identity and own
+        plans, then the plans it holds of each predecessor (``RejoinMessage``); not assigned
+        yet: one part, its announcement again (``order`` None, no plans)."""
+        with self.changed:
+            a = self.assign
+            s = self.spec
+            if a is None:  # its announcement again, as a rejoin (part 0 of 1, no plans)
+                return [RejoinMessage(vid=s.vid, vtype=s.vtype, direction=s.direction,
+                                      t=s.admit_s, v=s.v0_mps, pid=self.pid, order=None,
+                                      leader=None, lateral=None, opposite=None, inherited=(),
+                                      part=0, parts=1, source=s.vid, plans=())]
+            sets = [(s.vid, tuple(self.published), False)]
+            for vid, track in self.tracks.items():
+                plans = []
+                for i, plan in enumerate(track.plans):
+                    if plan.k != i or track._arrival[i] == math.inf:
+                        break  # a hole (lost on the channel): the prefix before it
+                    plans.append(plan.encode())
+                sets.append((vid, tuple(plans), track.vanished_at_s is not None))
+            inherited = tuple((role, vid) for vid, role in self.inherited.items())
+            return [RejoinMessage(vid=s.vid, vtype=s.vtype, direction=s.direction, t=s.admit_s,
+                                  v=s.v0_mps, pid=self.pid, order=a.order, leader=a.leader,
+                                  lateral=a.lateral, opposite=a.opposite, inherited=inherited,
+                                  part=i, parts=len(sets), source=src, plans=plans,
+                                  vanished=vanished)
+                    for i, (src, plans, vanished) in enumerate(sets)]
+
+    def rejoin(self) -> None:
+        """The coordinator is back after it went (a restart): send the rejoin."""
+        parts = self.rejoin_messages()
+        with self.changed:
+            self.rejoins += 1
+            for part in parts:
+                self.bus.publish(self.keys.rejoin(self.spec.vid), part.encode())
+        log.warning("%s: coordinator back; rejoined in %d part(s)", self.spec.vid, len(parts))
+
+    def coordinator_lost(self) -> None:
+        """The coordinator's liveliness token went: say so in the log. No relay comes until
+        it is back; the predecessors' plans go stale and the safe-state rule takes over."""
+        with self.changed:
+            t_s = self.ctl.state.t_s
+            log.warning("%s: coordinator lost at t=%.3f s", self.spec.vid, t_s)
+            self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
+                EventName.COORDINATOR_LOST, self.spec.vid, t_s, self.spec.vid,
+                {"k": self.ctl.state.k}).encode())
 
     def stop(self) -> None:
         for h in self._handles:
@@ -168,6 +219,8 @@ class AgentCore:
                     self.changes.append(msg)
                     self.changes.sort(key=lambda c: c.t)
                 return
+            if self.assign is not None and msg == self.assign:
+                self.rejoin_acks += 1  # the answer to a complete rejoin
             if self.assign is None:
                 self.assign = msg
                 for m in [msg, *self.changes]:
@@ -308,7 +361,7 @@ class AgentCore:
                 self._drop_events(self._tally.flush())  # before the exit ends the log
             msg = PlanMessage(**common, pred_t=(), pred_E=(), solve_ms=0.0, status=STATUS_EXIT,
                               used=())
-            self.bus.publish(self.keys.plan(self.spec.vid), msg.encode())
+            self._publish_plan(msg)
             self.done = True
             return msg
         with self.changed:
@@ -324,8 +377,14 @@ class AgentCore:
                           pred_E=tuple(map(float, r.pred_energy_j)), solve_ms=r.solve_ms,
                           status=r.status, used=prov.used, relax_gap=r.relax_gap,
                           slack_s=r.slack_s)
-        self.bus.publish(self.keys.plan(self.spec.vid), msg.encode())
+        self._publish_plan(msg)
         return msg
+
+    def _publish_plan(self, msg: PlanMessage) -> None:
+        payload = msg.encode()
+        with self.changed:  # a rejoin reads ``published`` from another thread
+            self.published.append(payload)
+        self.bus.publish(self.keys.plan(self.spec.vid), payload)
 
 
     def _note_safe_state(self, stale: tuple[str, ...], t_s: float) -> None:
@@ -372,17 +431,17 @@ def main(config: AgentConfig) -> int:
             return config.wall_epoch_s + t_sim / config.realtime
 
         core.connect()  # ready: the launcher sees the token
-        coordinator_up = threading.Event()
-        watch = bus.watch_liveliness(keys.coordinator_alive(), lambda _: coordinator_up.set(),
-                                     lambda _: None)
-        if not coordinator_up.wait(config.wait_timeout_s):
+        coordinator = _CoordinatorWatch(core)
+        watch = bus.watch_liveliness(keys.coordinator_alive(), coordinator.alive,
+                                     coordinator.gone)
+        if not coordinator.up.wait(config.wait_timeout_s):
             log.error("%s: no coordinator within %.0f s", spec.vid, config.wait_timeout_s)
+            watch.undeclare()
             core.stop()
             return 3
-        watch.undeclare()
         if realtime:  # appear on the road at the admission time, in real time
             time.sleep(max(0.0, wall_of(spec.admit_s) - time.time()))
-        core.announce()
+        coordinator.announce()
         crash_at_s = config.crash_at_s
         if crash_at_s is not None and crash_at_s < spec.admit_s:
             log.warning("%s: fault at %.3f s skipped: it is admitted at %.3f s", spec.vid,
@@ -408,10 +467,67 @@ def main(config: AgentConfig) -> int:
                                     crash_at_s)
                     else:
                         _crash(spec.vid, plan.k)
+            # its exit plan reaches its dependents only through the coordinator: if that is
+            # lost now (or is lost in the linger), stay for the rejoin of the restarted one
+            coordinator.linger(config.exit_linger_s, config.wait_timeout_s)
         finally:
+            watch.undeclare()
             core.stop()
             bus.close()
     return 0
+
+
+class _CoordinatorWatch:
+    """The agent process's view of the coordinator's liveliness token: up at the start, lost
+    (an event), back (a rejoin: ``AgentCore.rejoin``)."""
+
+    def __init__(self, core: AgentCore) -> None:
+        self.core = core
+        self.up = threading.Event()
+        self._lock = threading.Lock()
+        self._announced = False
+        self._lost = False
+
+    def alive(self, _key: str) -> None:
+        with self._lock:
+            back = self._lost
+            self._lost = False
+            announced = self._announced
+        self.up.set()
+        if back and announced:
+            self.core.rejoin()
+
+    def gone(self, _key: str) -> None:
+        with self._lock:
+            if self._lost:
+                return
+            self._lost = True
+            announced = self._announced
+        if announced:
+            self.core.coordinator_lost()
+        with self.core.changed:
+            self.core.changed.notify_all()
+
+    def announce(self) -> None:
+        with self._lock:
+            self._announced = True
+        self.core.announce()
+
+    def linger(self, linger_s: float, timeout_s: float) -> None:
+        """After the exit: wait ``linger_s`` [s wall] for a loss of the coordinator that
+        would take the exit plan with it; if it is lost, wait (up to ``timeout_s``) until the
+        restarted one has this CAV's rejoin (it re-sends the assignment)."""
+        core = self.core
+        with core.changed:
+            acks = core.rejoin_acks
+            core.changed.wait_for(lambda: self._lost, timeout=linger_s)
+            if self._lost:
+                log.warning("%s: exited while the coordinator is lost; waiting for it",
+                            core.spec.vid)
+                if not core.changed.wait_for(lambda: core.rejoin_acks > acks,
+                                             timeout=timeout_s):
+                    log.error("%s: no restarted coordinator took its rejoin within %.0f s",
+                              core.spec.vid, timeout_s)
 
 
 def channel_for(bus: Bus, keys: RunKeys, vid: str, network: dict | ChannelParams | None, *,

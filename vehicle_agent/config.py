@@ -58,6 +58,9 @@ class AgentConfig:
     crash_at_s: float | None = None
     # the channel on the plans relayed to it (ChannelParams.to_dict()); None: a perfect one
     network: dict | None = None
+    # [s wall] after its exit plan the process stays this long, so that a coordinator lost
+    # before relaying it is waited for and rejoined (docs/run.md, "Node restarts")
+    exit_linger_s: float = 0.5
 
     def __post_init__(self) -> None:
         k = self.crash_at_k

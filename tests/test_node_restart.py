@@ -1,0 +1,116 @@
+"""Node crashes in a multi-process run (issue 11, item 5): a killed coordinator is restarted
+and rebuilds its books from the agents; its third crash ends the run with exit code 3; a
+killed launcher leaves no process of its run behind.
+
+Marked slow: each test runs real processes on loopback Zenoh.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from signalfree.common.params import Params
+from signalfree.common.scenario import generate
+from signalfree.launch.faults import Fault
+from signalfree.launch.recording import LogReader
+from signalfree.launch.run import RunConfig, main
+from test_run_e2e import applied, plans_of
+
+pytestmark = pytest.mark.slow
+P = Params()
+N = 6
+
+
+def run(tmp_path, name, faults=()):
+    sc = generate(N, 700, 1, "mixed", P.road, P.body)
+    out = tmp_path / f"{name}.mcap"
+    summary, code = main(RunConfig(sc, P, out, f"nr{name}", progress=False, timeout_s=300,
+                                   faults=tuple(faults)))
+    return out, summary, code
+
+
+def topics(path) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    with LogReader(path) as reader:
+        for rec in reader.messages():
+            kind = rec.topic.rsplit("/", 1)[-1]
+            counts[kind] = counts.get(kind, 0) + 1
+    return counts
+
+
+def test_a_restarted_coordinator_rebuilds_and_the_run_is_bit_identical(tmp_path):
+    out, summary, code = run(tmp_path, "kill", [Fault("kill", "coordinator", 4.0, True)])
+    assert code == 0, summary["safety"]["violations"]
+    assert summary["safety"]["ok"] and summary["completed"] == N
+    restarts = summary["run"]["restarts"]
+    assert len(restarts) == 1 and restarts[0]["injected"] and restarts[0]["exitcode"] == -9
+    assert topics(out).get("rejoin", 0) >= 1  # the rejoins are in the log
+    free, _, free_code = run(tmp_path, "free")
+    assert free_code == 0
+    # deterministic: the outage costs no sim time at all, every CAV drives as without it
+    assert applied(plans_of(out)) == applied(plans_of(free))
+
+
+def test_the_third_coordinator_crash_ends_the_run_with_exit_code_3(tmp_path):
+    faults = [Fault("kill", "coordinator", t, True) for t in (2.0, 3.0, 4.0)]
+    out, summary, code = run(tmp_path, "thrice", faults)
+    assert code == 3
+    assert "crashed 3 times" in summary["run"]["node_failure"]
+    assert len(summary["run"]["restarts"]) == 2
+
+
+def _descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(d.name))
+    out, todo = [], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG, /proc")
+def test_a_killed_launcher_leaves_no_process_of_its_run(tmp_path):
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "signalfree.launch.cli", "run", "--vehicles", str(N),
+         "--realtime", "1", "--out", str(tmp_path / "o.mcap"), "--no-progress"],
+        start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        # the event: the fork server, the recorder, the coordinator and agents are up
+        cap = time.monotonic() + 120
+        while len(_descendants(launcher.pid)) < 5 and time.monotonic() < cap:
+            assert launcher.poll() is None, "the run ended before it could be killed"
+            time.sleep(0.05)
+        nodes = _descendants(launcher.pid)
+        assert len(nodes) >= 5
+        os.kill(launcher.pid, signal.SIGKILL)
+        launcher.wait(30)
+        cap = time.monotonic() + 30  # generous: the figure itself is measured by a benchmark
+        while any(_alive(p) for p in nodes) and time.monotonic() < cap:
+            time.sleep(0.05)
+        assert [p for p in nodes if _alive(p)] == []
+    finally:
+        if launcher.poll() is None:
+            os.killpg(launcher.pid, signal.SIGKILL)
