@@ -9,7 +9,7 @@
 #
 # Each host is its own network (host-a, host-b): a node there reaches only its own router, by
 # its service name. The two routers also sit on `wan`, the link between the hosts, and
-# router-b connects to router-a across it (--connect tcp/router-a:7447). Names and 0.0.0.0 are
+# router-b connects to router-a across it (--connect tls/router-a:7447). Names and 0.0.0.0 are
 # off loopback, so every command carries the one opt-in, --allow-remote. No port is published
 # to the host; multicast scouting stays off as everywhere (common/zenoh_config.py). On real
 # machines the same commands run with real addresses: docs/deployment.md.
@@ -18,6 +18,15 @@
 #       --exit-code-from recorder
 #
 # The recorder stops once all 20 exit plans are recorded; the log is ./logs/two-host.mcap.
+#
+# Secure (docs/security.md): every link is mutual TLS with per-run credentials and the
+# routers enforce the access control. Make the materials once, before `up`, in ./creds (the
+# routers' certificate names both router services):
+#
+#   signalfree credentials --out creds --run-id two-host --hostname router-a --hostname router-b
+#
+# Each container mounts only what its node needs, read-only: the manifest, the CA certificate
+# and its own nodes/<name>/ (a router also router/users.txt), as on real hosts.
 name: signalfree-two-host
 
 networks:
@@ -64,17 +73,27 @@ services:
   # -- host A ------------------------------------------------------------------------------
   router-a:
     <<: *node
-    command: ["signalfree", "router", "--listen", "tcp/0.0.0.0:7447", "--allow-remote"]
+    command: ["signalfree", "router", "--listen", "tls/0.0.0.0:7447", "--allow-remote",
+              "--credentials", "/creds"]
     networks: [host-a, wan]
+    volumes: &router-creds
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/router:/creds/router:ro
+      - ./creds/nodes/router:/creds/nodes/router:ro
     healthcheck: *router-healthcheck
 
   recorder:
     <<: *node
-    command: ["signalfree", "recorder", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--out", "/logs/two-host.mcap", "--expected-exits", "20"]
+    command: ["signalfree", "recorder", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--out", "/logs/two-host.mcap", "--expected-exits", "20",
+              "--credentials", "/creds"]
     networks: [host-a]
     volumes:
       - ./logs:/logs
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/recorder:/creds/nodes/recorder:ro
     depends_on:
       router-a:
         condition: service_healthy
@@ -82,9 +101,13 @@ services:
   coordinator:
     <<: *node
     # roster: the admission times of the default scenario (the paper's)
-    command: ["signalfree", "coordinator", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host"]
+    command: ["signalfree", "coordinator", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--credentials", "/creds"]
     networks: [host-a]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/coordinator:/creds/nodes/coordinator:ro
     depends_on:
       router-a:
         condition: service_healthy
@@ -93,52 +116,93 @@ services:
   # default scenario by its vid. v01-v10 on host A:
   agent-v01:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v01"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v01", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v01:/creds/nodes/v01:ro
   agent-v02:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v02"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v02", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v02:/creds/nodes/v02:ro
   agent-v03:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v03"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v03", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v03:/creds/nodes/v03:ro
   agent-v04:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v04"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v04", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v04:/creds/nodes/v04:ro
   agent-v05:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v05"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v05", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v05:/creds/nodes/v05:ro
   agent-v06:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v06"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v06", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v06:/creds/nodes/v06:ro
   agent-v07:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v07"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v07", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v07:/creds/nodes/v07:ro
   agent-v08:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v08"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v08", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v08:/creds/nodes/v08:ro
   agent-v09:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v09"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v09", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v09:/creds/nodes/v09:ro
   agent-v10:
     <<: *agent-a
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-a:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v10"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-a:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v10", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v10:/creds/nodes/v10:ro
 
   # -- host B ------------------------------------------------------------------------------
   router-b:
     <<: *node
     # linked to host A's router across `wan`; Zenoh retries until router-a answers
-    command: ["signalfree", "router", "--listen", "tcp/0.0.0.0:7447", "--allow-remote",
-              "--connect", "tcp/router-a:7447"]
+    command: ["signalfree", "router", "--listen", "tls/0.0.0.0:7447", "--allow-remote",
+              "--connect", "tls/router-a:7447", "--credentials", "/creds"]
     networks: [host-b, wan]
+    volumes: *router-creds
     healthcheck: *router-healthcheck
     depends_on:
       router-a:
@@ -147,41 +211,81 @@ services:
   # v11-v20 on host B:
   agent-v11:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v11"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v11", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v11:/creds/nodes/v11:ro
   agent-v12:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v12"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v12", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v12:/creds/nodes/v12:ro
   agent-v13:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v13"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v13", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v13:/creds/nodes/v13:ro
   agent-v14:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v14"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v14", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v14:/creds/nodes/v14:ro
   agent-v15:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v15"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v15", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v15:/creds/nodes/v15:ro
   agent-v16:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v16"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v16", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v16:/creds/nodes/v16:ro
   agent-v17:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v17"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v17", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v17:/creds/nodes/v17:ro
   agent-v18:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v18"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v18", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v18:/creds/nodes/v18:ro
   agent-v19:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v19"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v19", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v19:/creds/nodes/v19:ro
   agent-v20:
     <<: *agent-b
-    command: ["signalfree", "agent", "--endpoint", "tcp/router-b:7447", "--allow-remote",
-              "--run-id", "two-host", "--vid", "v20"]
+    command: ["signalfree", "agent", "--endpoint", "tls/router-b:7447", "--allow-remote",
+              "--run-id", "two-host", "--vid", "v20", "--credentials", "/creds"]
+    volumes:
+      - ./creds/manifest.json:/creds/manifest.json:ro
+      - ./creds/ca.pem:/creds/ca.pem:ro
+      - ./creds/nodes/v20:/creds/nodes/v20:ro

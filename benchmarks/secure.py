@@ -6,6 +6,10 @@ TLS), in alternating order so that load on the machine falls on both alike. Prin
 time of every run, the median ratio secure/plain, and whether the applied states of the two
 modes are identical (they must be: security changes who may say what, not what is said).
 
+Wall time on a machine shared with other work is noisy, so each run's CPU time is printed too:
+this process's (the launcher and its routers) plus that of every node process, which the
+fork server reaps (its children's CPU, from ``/proc``), the figure load disturbs least.
+
 Run: ``python benchmarks/secure.py [--rounds R] [--vehicles N]``
 """
 
@@ -26,6 +30,20 @@ def applied(path: Path) -> dict:
                 for vid, ms in run.plans.items()}
 
 
+def cpu_s() -> float:
+    """CPU seconds so far of this process and of the fork server's reaped children."""
+    import os
+    from multiprocessing import forkserver
+
+    total = time.process_time()
+    pid = getattr(forkserver._forkserver, "_forkserver_pid", None)
+    if pid is not None:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        total += (int(fields[13]) + int(fields[14])) / os.sysconf("SC_CLK_TCK")  # cutime, cstime
+    return total
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=2)
@@ -40,24 +58,32 @@ def main() -> None:
     params = Params()
     sc = generate(args.vehicles, 700, args.seed, "mixed", params.road, params.body)
     walls: dict[bool, list[float]] = {False: [], True: []}
+    cpus: dict[bool, list[float]] = {False: [], True: []}
     states: dict[bool, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
             for secure in ((False, True) if r % 2 == 0 else (True, False)):
                 out = Path(tmp) / f"r{r}-{'secure' if secure else 'plain'}.mcap"
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), cpu_s()
                 summary, code = run_main(RunConfig(sc, params, out, f"b{r}{int(secure)}",
                                                    progress=False, secure=secure))
-                wall = time.perf_counter() - t0
+                wall, cpu = time.perf_counter() - t0, cpu_s() - c0
                 walls[secure].append(wall)
+                cpus[secure].append(cpu)
                 states.setdefault(secure, applied(out))
                 print(f"round {r} {'secure' if secure else 'plain '}: {wall:6.1f} s wall, "
-                      f"exit {code}, safe {summary['safety']['ok']}", flush=True)
+                      f"{cpu:6.1f} s CPU, exit {code}, safe {summary['safety']['ok']}",
+                      flush=True)
     ratios = [s / p for s, p in zip(walls[True], walls[False])]
     print(f"plain  median {statistics.median(walls[False]):.1f} s; "
           f"secure median {statistics.median(walls[True]):.1f} s")
     print(f"secure/plain per round: {', '.join(f'{x:.3f}' for x in ratios)}; "
           f"median {statistics.median(ratios):.3f}")
+    cpu_ratios = [s / p for s, p in zip(cpus[True], cpus[False])]
+    print(f"CPU: plain median {statistics.median(cpus[False]):.1f} s; secure median "
+          f"{statistics.median(cpus[True]):.1f} s; secure/plain per round: "
+          f"{', '.join(f'{x:.3f}' for x in cpu_ratios)}; median "
+          f"{statistics.median(cpu_ratios):.3f}")
     print(f"applied states identical: {states[False] == states[True]}")
 
 

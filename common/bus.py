@@ -21,7 +21,15 @@ router's access control is built from) hands each node its own handle, ``bus.nod
 which is a Bus too. What a node may not publish (or declare as a token) is dropped and counted
 in ``bus.denied`` (``{(name, key): count}``), as the router drops it; a node is delivered only
 what it may receive or watch. So ``bus.node("v2").publish(keys.assign("v1"), ...)`` reaches
-nobody, as on a secure Zenoh run::
+nobody, as on a secure Zenoh run.
+
+Limits: a payload above ``max_payload_bytes`` is not delivered (counted in ``oversized``,
+reported to ``on_oversized``); given ``limits`` (``params.limits``), neither is a message above
+its sender's rate (``common/rate_limit.py``: counted in ``rate_limited`` by sender, reported to
+``on_limited``). Without ``limits`` an InMemoryBus has no rate limit, so unit tests need no
+clock; the Zenoh bus always has one.
+
+Use with an access table::
 
     bus = InMemoryBus(access=Access("r1", {"v1": Role.VEHICLE, "coordinator": Role.COORDINATOR}))
     v1, coord = bus.node("v1"), bus.node("coordinator")
@@ -34,8 +42,11 @@ import threading
 from collections import Counter
 from typing import TYPE_CHECKING, Callable, Protocol
 
+from signalfree.common.rate_limit import SenderLimiter, rate_guard
+
 if TYPE_CHECKING:
     from signalfree.common.access import Access
+    from signalfree.common.params import LimitParams
 
 Handler = Callable[[str, bytes], None]  # (key, payload)
 SequencedHandler = Callable[[str, bytes, "int | None"], None]  # (key, payload, sequence)
@@ -60,7 +71,11 @@ class Bus(Protocol):
     def publish(self, key: str, payload: bytes) -> None: ...
 
     def subscribe(self, key_expr: str, handler: Handler,
-                  on_oversized: SizeHandler | None = None) -> Handle: ...
+                  on_oversized: SizeHandler | None = None,
+                  on_limited: KeyHandler | None = None) -> Handle:
+        """``on_oversized(key, size)``: a payload above the size limit was not delivered;
+        ``on_limited(key)``: a message above its sender's rate limit was not delivered."""
+        ...
 
     def subscribe_sequenced(self, key_expr: str, handler: SequencedHandler,
                             on_miss: MissHandler | None = None) -> Handle:
@@ -93,6 +108,11 @@ def key_expr_regex(key_expr: str) -> re.Pattern[str]:
     if pattern.endswith("(?:[^/]+/)*"):  # bare "**"
         pattern = "[^/]+(?:/[^/]+)*"
     return re.compile("^" + pattern + "$")
+
+
+def limiter_for(limits: LimitParams | None) -> SenderLimiter | None:
+    """One subscription's per-sender buckets (``common/rate_limit.py``); None: no limit."""
+    return None if limits is None else SenderLimiter(limits.sender_rate_hz, limits.sender_burst)
 
 
 def size_guard(handler: Handler, on_oversized: SizeHandler | None, limit: int,
@@ -145,7 +165,8 @@ class InMemoryBus:
     number of vehicles.
     """
 
-    def __init__(self, access: Access | None = None) -> None:
+    def __init__(self, access: Access | None = None,
+                 limits: LimitParams | None = None) -> None:
         self._lock = threading.RLock()
         self._subs: dict[int, tuple[re.Pattern[str], Handler]] = {}  # wildcard subscriptions
         self._exact: dict[str, dict[int, Handler]] = {}  # literal key -> {id: handler}
@@ -158,6 +179,9 @@ class InMemoryBus:
         self.denied: Counter[tuple[str, str]] = Counter()  # (node, key) -> messages refused
         self.max_payload_bytes = MAX_PAYLOAD_BYTES
         self.oversized: Counter[str] = Counter()  # key -> payloads above max_payload_bytes
+        # None: no rate limit (unit tests stay clock-free); a run passes params.limits
+        self.limits = limits
+        self.rate_limited: Counter[str] = Counter()  # sender -> messages above its limit
 
     def node(self, name: str) -> NodeBus:
         """The handle of node ``name`` (the bus needs an ``access`` table that names it)."""
@@ -191,14 +215,18 @@ class InMemoryBus:
                 handler(key, bytes(payload))
 
     def subscribe(self, key_expr: str, handler: Handler,
-                  on_oversized: SizeHandler | None = None) -> Handle:
-        deliver = size_guard(handler, on_oversized, self.max_payload_bytes, self.oversized,
-                             self._lock)
+                  on_oversized: SizeHandler | None = None,
+                  on_limited: KeyHandler | None = None) -> Handle:
+        deliver = rate_guard(
+            size_guard(handler, on_oversized, self.max_payload_bytes, self.oversized,
+                       self._lock),
+            on_limited, limiter_for(self.limits), self.rate_limited, self._lock)
         return self._add(key_expr, deliver)
 
     def subscribe_sequenced(self, key_expr: str, handler: SequencedHandler,
                             on_miss: MissHandler | None = None) -> Handle:
-        """Nothing is ever missed here, so ``on_miss`` is never called."""
+        """Nothing is ever missed here, so ``on_miss`` is never called. Not rate-limited: the
+        recorder records everything (``common/rate_limit.py`` limits the nodes that act)."""
         return self._add(key_expr, _Sequenced(handler, self.max_payload_bytes, self.oversized,
                                               self._lock))
 
@@ -283,7 +311,8 @@ class NodeBus:
         self._bus.publish(key, payload)
 
     def subscribe(self, key_expr: str, handler: Handler,
-                  on_oversized: SizeHandler | None = None) -> Handle:
+                  on_oversized: SizeHandler | None = None,
+                  on_limited: KeyHandler | None = None) -> Handle:
         access, name = self._access, self.name
 
         def deliver(key: str, payload: bytes) -> None:
@@ -294,7 +323,11 @@ class NodeBus:
             if on_oversized is not None and access.may_receive(name, key):
                 on_oversized(key, size)
 
-        return self._bus.subscribe(key_expr, deliver, too_big)
+        def limited(key: str) -> None:
+            if on_limited is not None and access.may_receive(name, key):
+                on_limited(key)
+
+        return self._bus.subscribe(key_expr, deliver, too_big, limited)
 
     def subscribe_sequenced(self, key_expr: str, handler: SequencedHandler,
                             on_miss: MissHandler | None = None) -> Handle:

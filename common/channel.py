@@ -257,16 +257,19 @@ class ChannelBus:
         self.inner.publish(key, payload)
 
     def subscribe(self, key_expr: str, handler: Handler,
-                  on_oversized: SizeHandler | None = None) -> Handle:
+                  on_oversized: SizeHandler | None = None,
+                  on_limited: KeyHandler | None = None) -> Handle:
         """Plain handlers get what is not lost (sim mode: at once; wall mode: after the delay)."""
         return self.subscribe_timed(key_expr, lambda key, payload, delay_s: (
-            None if delay_s is None else handler(key, payload)), on_oversized)
+            None if delay_s is None else handler(key, payload)), on_oversized, on_limited)
 
     def subscribe_timed(self, key_expr: str, handler: TimedHandler,
-                        on_oversized: SizeHandler | None = None) -> Handle:
+                        on_oversized: SizeHandler | None = None,
+                        on_limited: KeyHandler | None = None) -> Handle:
         if not self.applies(key_expr):
             return self.inner.subscribe(
-                key_expr, lambda key, payload: handler(key, payload, 0.0), on_oversized)
+                key_expr, lambda key, payload: handler(key, payload, 0.0), on_oversized,
+                on_limited)
 
         def on_message(key: str, payload: bytes) -> None:
             delay_s = self.fate(key, payload)
@@ -279,7 +282,7 @@ class ChannelBus:
             else:
                 self._later(delay_s / self.speedup, lambda: handler(key, payload, delay_s))
 
-        return self.inner.subscribe(key_expr, on_message, on_oversized)
+        return self.inner.subscribe(key_expr, on_message, on_oversized, on_limited)
 
     def _later(self, wall_s: float, fn: Callable[[], None]) -> None:
         box: list[Any] = []
@@ -318,9 +321,11 @@ class ChannelBus:
 
 
 def subscribe_timed(bus: Bus, key_expr: str, handler: TimedHandler,
-                    on_oversized: SizeHandler | None = None) -> Handle:
+                    on_oversized: SizeHandler | None = None,
+                    on_limited: KeyHandler | None = None) -> Handle:
     """Subscribe with fates on a :class:`ChannelBus`; on any other bus every delay is 0.0."""
     timed = getattr(bus, "subscribe_timed", None)
     if timed is not None:
-        return timed(key_expr, handler, on_oversized)
-    return bus.subscribe(key_expr, lambda key, payload: handler(key, payload, 0.0), on_oversized)
+        return timed(key_expr, handler, on_oversized, on_limited)
+    return bus.subscribe(key_expr, lambda key, payload: handler(key, payload, 0.0), on_oversized,
+                         on_limited)

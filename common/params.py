@@ -315,6 +315,27 @@ class SafetySettings:
 
 
 @dataclass(frozen=True)
+class LimitParams:
+    """What one sender may put on a subscriber, at the bus seam (``common/rate_limit.py``).
+
+    A token bucket per sender (a vehicle, by the vid in its keys) and subscription: ``burst``
+    messages at once, ``sender_rate_hz`` per second sustained; the rest is dropped and counted
+    (``rate_limited``). Sized far above any genuine sender (a plan per MPC step; an advanced
+    subscriber's recovery hands over a cache at once), so a genuine run never meets them.
+    """
+
+    sender_rate_hz: float = 1000.0  # [1/s wall] [chosen] sustained messages per sender
+    sender_burst: int = 1000  # [messages] [chosen] what a sender may send at once
+
+    def __post_init__(self) -> None:
+        _positive("limits", sender_rate_hz=self.sender_rate_hz)
+        if isinstance(self.sender_burst, bool) or not isinstance(self.sender_burst, int) \
+                or self.sender_burst < 1:
+            raise ConfigError(f"limits.sender_burst must be an integer >= 1, got "
+                              f"{self.sender_burst!r}")
+
+
+@dataclass(frozen=True)
 class Params:
     """Every model parameter, weight and solver setting of a run."""
 
@@ -327,6 +348,7 @@ class Params:
     solver: SolverSettings = field(default_factory=SolverSettings)
     tolerances: Tolerances = field(default_factory=Tolerances)
     safety: SafetySettings = field(default_factory=SafetySettings)
+    limits: LimitParams = field(default_factory=LimitParams)
 
     def __post_init__(self) -> None:
         if self.road.v_min_mps > self.road.v_exit_mps:

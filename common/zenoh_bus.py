@@ -46,6 +46,9 @@ Semantics, beyond the protocol in ``bus.py``:
 - Readiness: declarations from one session reach the router in order, so once a remote
   observer sees a liveliness token that was declared after a subscriber, that subscriber is
   routed. Nodes declare their token last for this reason.
+- ``subscribe`` has per-sender rate limits (``common/rate_limit.py``; ``limits``, by default
+  ``LimitParams()``): above them a message is counted and reported, not delivered.
+  ``subscribe_sequenced`` (the recorder's) has none: the log records everything.
 - After :meth:`ZenohBus.close`, ``publish`` is a no-op (as on a closed InMemoryBus) and
   declaring anything raises :class:`~signalfree.common.errors.SignalfreeError`.
 """
@@ -71,9 +74,12 @@ from signalfree.common.bus import (
     Handler,
     KeyHandler,
     SizeHandler,
+    limiter_for,
     size_guard,
 )
 from signalfree.common.errors import ConfigError, SignalfreeError
+from signalfree.common.params import LimitParams
+from signalfree.common.rate_limit import rate_guard
 from signalfree.common.zenoh_config import (
     RECONNECT_PERIOD_MAX_S,
     endpoint_for,
@@ -84,6 +90,7 @@ from signalfree.common.zenoh_config import (
 
 log = logging.getLogger(__name__)
 
+DEFAULT_LIMITS = LimitParams()  # every Zenoh bus has per-sender rate limits unless told None
 ROUTER_PORT_ATTEMPTS = 8  # free_port() can race with another process binding the same port
 LinkHandler = Callable[[str, str], None]  # (remote locator, remote Zenoh id)
 SequencedHandler = Callable[[str, bytes, "int | None"], None]  # (key, payload, sequence)
@@ -196,7 +203,8 @@ class ZenohBus:
     # (common/zenoh_config: its connect retry)
     reconnect_period_max_s = RECONNECT_PERIOD_MAX_S
 
-    def __init__(self, session: zenoh.Session, recovery: Recovery | None = None) -> None:
+    def __init__(self, session: zenoh.Session, recovery: Recovery | None = None, *,
+                 limits: LimitParams | None = DEFAULT_LIMITS) -> None:
         self._session = session
         self.recovery = recovery
         self._lock = threading.RLock()
@@ -205,6 +213,8 @@ class ZenohBus:
         self.closed = False
         self.max_payload_bytes = MAX_PAYLOAD_BYTES
         self.oversized: Counter[str] = Counter()  # key -> payloads above max_payload_bytes
+        self.limits = limits  # per-sender rate limits (common/rate_limit.py); None: none
+        self.rate_limited: Counter[str] = Counter()  # sender -> messages above its limit
         self.missed: Counter[str] = Counter()  # key -> messages Zenoh could not recover
         self.evicted = 0  # publishers undeclared to keep max_publishers
         self._links: Any = None  # link listener (declared with recovery, or by connected_for_s)
@@ -216,7 +226,8 @@ class ZenohBus:
 
     @classmethod
     def open(cls, config: zenoh.Config, recovery: Recovery | None = None, *,
-             connect_retry_s: float = 0.0) -> ZenohBus:
+             connect_retry_s: float = 0.0,
+             limits: LimitParams | None = DEFAULT_LIMITS) -> ZenohBus:
         """Open a session on ``config`` (build it with ``zenoh_config``), with ``recovery``
         (default: :class:`Recovery`; none when ``SIGNALFREE_ZENOH_RECOVERY=off``).
 
@@ -229,7 +240,7 @@ class ZenohBus:
         deadline = time.monotonic() + connect_retry_s
         while True:
             try:
-                return cls(zenoh.open(config), recovery)
+                return cls(zenoh.open(config), recovery, limits=limits)
             except zenoh.ZError as exc:
                 if time.monotonic() >= deadline:
                     raise ConfigError(f"cannot open a Zenoh session: {exc}") from exc
@@ -273,11 +284,15 @@ class ZenohBus:
             raise SignalfreeError(f"zenoh publish on {key} failed: {exc}") from exc
 
     def subscribe(self, key_expr: str, handler: Handler,
-                  on_oversized: SizeHandler | None = None) -> Handle:
+                  on_oversized: SizeHandler | None = None,
+                  on_limited: KeyHandler | None = None) -> Handle:
         """Payloads above ``max_payload_bytes`` are not handed to ``handler``: counted in
-        ``oversized`` and reported to ``on_oversized(key, size)`` (``bus.MAX_PAYLOAD_BYTES``)."""
-        call = _guarded(f"subscriber {key_expr}", size_guard(
-            handler, on_oversized, self.max_payload_bytes, self.oversized, self._lock))
+        ``oversized`` and reported to ``on_oversized(key, size)`` (``bus.MAX_PAYLOAD_BYTES``);
+        nor are messages above their sender's rate limit: counted in ``rate_limited`` and
+        reported to ``on_limited(key)`` (``common/rate_limit.py``)."""
+        call = _guarded(f"subscriber {key_expr}", rate_guard(
+            size_guard(handler, on_oversized, self.max_payload_bytes, self.oversized, self._lock),
+            on_limited, limiter_for(self.limits), self.rate_limited, self._lock))
 
         def on_sample(sample: zenoh.Sample) -> None:
             call(str(sample.key_expr), sample.payload.to_bytes())

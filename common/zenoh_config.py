@@ -43,6 +43,7 @@ from typing import Any
 
 import zenoh
 
+from signalfree.common.bus import MAX_PAYLOAD_BYTES
 from signalfree.common.errors import ConfigError
 from signalfree.common.zenoh_security import (
     Materials,
@@ -157,6 +158,14 @@ def port_of(endpoint: str) -> int:
     return int(endpoint.rsplit(":", 1)[1])
 
 
+# The largest message a router takes in [bytes]. Zenoh's default (1 GiB) let one 4 MB payload
+# stall every link it crossed for seconds and left deterministic runs waiting for relays that
+# never came (benchmarks/attacks.py). Above this a message is dropped where it enters the
+# router (the sender's link stays up; Zenoh logs it at the router, no node sees it); between
+# the bus's MAX_PAYLOAD_BYTES (256 KiB) and this it is delivered and counted ``oversized``.
+ROUTER_MAX_MESSAGE_BYTES = 4 * MAX_PAYLOAD_BYTES
+
+
 def router_config_dict(port: int | None = None, *, listen: str | None = None,
                        connect: Iterable[str] = (),
                        allow_remote: bool = False,
@@ -189,6 +198,8 @@ def router_config_dict(port: int | None = None, *, listen: str | None = None,
         "listen": {"endpoints": [endpoint]},
         "connect": {"endpoints": peers, **copy.deepcopy(_ROUTER_CONNECT_RETRY)},
         "scouting": copy.deepcopy(_SCOUTING),
+        # the router refuses to reassemble a message above this: see ROUTER_MAX_MESSAGE_BYTES
+        "transport": {"link": {"rx": {"max_message_size": ROUTER_MAX_MESSAGE_BYTES}}},
     }
     return config if security is None else merge(config, router_part(security))
 

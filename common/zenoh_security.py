@@ -337,17 +337,25 @@ def _with_adv(keys: list[str]) -> list[str]:
     return keys + [f"{k}/@adv/**" for k in keys]
 
 
-def acl_dict(run_id: str, nodes: Mapping[str, Role]) -> dict[str, Any]:
+def acl_dict(run_id: str, nodes: Mapping[str, Role], *, tls: bool = False) -> dict[str, Any]:
     """The router's ``access_control`` section for these nodes (default deny), from the one
     table of ``common/access.py``: a node may put, declare tokens and answer queries on its
-    PUBLISH and TOKENS keys, and subscribe to (and be sent) its RECEIVE and WATCH keys."""
+    PUBLISH and TOKENS keys, and subscribe to (and be sent) its RECEIVE and WATCH keys.
+
+    Nodes are matched by their usrpwd user name; another router of a mesh, with ``tls``, by
+    its certificate's common name instead: Zenoh does not carry the user name of a link
+    between two routers (measured: a username subject never matches one, so a secure mesh
+    did not connect), while mutual TLS names both ends. Without TLS a secure mesh of several
+    routers cannot tell its routers apart and stays unlinked (``run --secure`` always has
+    TLS)."""
     p = f"{ROOT}/{check_id('run id', run_id)}"
     rules: list[dict] = []
     subjects: list[dict] = []
     policies: list[dict] = []
     for i, (name, role) in enumerate(nodes.items()):
         sid = f"s{i}"
-        subjects.append({"id": sid, "usernames": [name]})
+        subjects.append({"id": sid, "cert_common_names": [name]} if tls and role == Role.ROUTER
+                        else {"id": sid, "usernames": [name]})
         if role == Role.ROUTER:  # other routers of the mesh forward everything
             mine = [_rule(f"{sid}-all", _ALL, ["ingress", "egress"], ["**", "**/@adv/**"])]
         else:
@@ -389,7 +397,8 @@ def router_part(materials: Materials) -> dict[str, Any]:
     if materials.tls:
         transport.update(_tls_link(sec, listen=True))
     return {"transport": transport, "access_control": acl_dict(materials.run_id,
-                                                               materials.nodes)}
+                                                               materials.nodes,
+                                                               tls=materials.tls)}
 
 
 def client_part(sec: NodeSecurity) -> dict[str, Any]:

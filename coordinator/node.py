@@ -27,7 +27,7 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from types import MappingProxyType
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
@@ -47,7 +47,7 @@ from signalfree.common.messages import (
     PlanMessage,
     decode_message,
 )
-from signalfree.common.params import RoadParams
+from signalfree.common.params import LimitParams, RoadParams
 from signalfree.common.signals import SignalStop
 from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.common.zenoh_security import NodeSecurity
@@ -131,7 +131,10 @@ class Coordinator:
     ``emit_drop_events``: also publish ``EventMessage(event="dropped")`` events, so a drop
     shows in the run's log and not only in this process's counters: at most one per reason
     per ``drop_interval_s`` [s on ``clock``], with the count it stands for
-    (``common/drop_tally.py``), so a flood of junk is not echoed as a flood of events.
+    (``common/drop_tally.py``), so a flood of junk is not echoed as a flood of events. The
+    log lines of drops go through the same tally (one per reason per interval, with its count)
+    whether or not events are emitted. A message above its sender's rate limit at the bus seam
+    (``common/rate_limit.py``) is a drop too, ``rate_limited``.
     """
 
     def __init__(self, bus: Bus, run_id: str | RunKeys,
@@ -180,11 +183,11 @@ class Coordinator:
             self._started = True
         k = self.keys
         try:
-            too_big = self._guard(self._on_oversized)
-            self._handles.append(self._bus.subscribe(k.all_announces(),
-                                                     self._guard(self._on_announce), too_big))
-            self._handles.append(self._bus.subscribe(k.all_plans(), self._guard(self._on_plan),
-                                                     too_big))
+            too_big, limited = self._guard(self._on_oversized), self._guard(self._on_limited)
+            self._handles.append(self._bus.subscribe(
+                k.all_announces(), self._guard(self._on_announce), too_big, limited))
+            self._handles.append(self._bus.subscribe(
+                k.all_plans(), self._guard(self._on_plan), too_big, limited))
             self._handles.append(self._bus.watch_liveliness(
                 k.all_alive(), self._guard(self._on_alive), self._guard(self._on_gone)))
             # Last: whoever sees this token knows every subscription above is in place.
@@ -201,8 +204,7 @@ class Coordinator:
         with self._lock:
             if self._closed:
                 return
-            if self._emit_drops:
-                self._drop_events(self._tally.flush())
+            self._drop_events(self._tally.flush())
             self._closed = True
             timers = list(self._timers.values())
             self._timers.clear()
@@ -288,7 +290,6 @@ class Coordinator:
         return msg
 
     def _drop_early(self, key: str, reason: str, detail: str) -> None:
-        log.warning("dropped message on %s: %s (%s)", key, reason, detail)
         with self._lock:
             self._drop(key, vid_of(key) or "", reason, detail, None)
         self._flush()
@@ -296,6 +297,9 @@ class Coordinator:
 
     def _on_oversized(self, key: str, size: int) -> None:
         self._drop_early(key, DropReason.OVERSIZED, f"{size} bytes")
+
+    def _on_limited(self, key: str) -> None:
+        self._drop_early(key, DropReason.RATE_LIMITED, "above its sender's rate limit")
 
     def _on_announce(self, key: str, payload: bytes) -> None:
         with self._lock:
@@ -310,8 +314,6 @@ class Coordinator:
                 return
             decision = self._book.announce(msg)
             if decision.dropped is not None:
-                log.warning("dropped announcement of %s: %s (%s)", msg.vid, decision.dropped,
-                            decision.detail)
                 self._drop(key, msg.vid, decision.dropped, decision.detail, msg.t)
             else:
                 self._sim_now = max(self._sim_now, msg.t)
@@ -338,9 +340,8 @@ class Coordinator:
                 return
             decision = self._book.record_plan(plan, payload)
             if decision.dropped is not None:
-                log.warning("dropped plan %s k=%d: %s (%s)", plan.vid, plan.k, decision.dropped,
-                            decision.detail)
-                self._drop(key, plan.vid, decision.dropped, decision.detail, plan.t)
+                self._drop(key, plan.vid, decision.dropped, f"k={plan.k}: {decision.detail}",
+                           plan.t)
             else:
                 self._sim_now = max(self._sim_now, plan.t)
                 if decision.notes:
@@ -462,20 +463,25 @@ class Coordinator:
         self._dropped[reason] = self._dropped.get(reason, 0) + 1
 
     def _drop(self, key: str, vid: str, reason: str, detail: str, t: float | None) -> None:
+        """Count a drop; the log line and the ``dropped`` event go through the tally, so a
+        flood is one line and one event per reason per interval, with its count."""
         self._count_drop(reason)
-        if self._emit_drops and not self._closed:
-            if t is None:
+        if not self._closed:
+            if t is None or not math.isfinite(t):  # a forged plan's NaN is no event time
                 t = self._book.last_sim_time(vid) if vid else None
             self._drop_events(self._tally.add(reason, {
                 "vid": vid, "t": self._sim_now if t is None else t,
                 "key": self.keys.strip(key), "detail": detail[:500]}))
 
     def _drop_events(self, due: list[tuple[str, dict]]) -> None:
-        for _, detail in due:
+        for reason, detail in due:
             detail = dict(detail)
             vid, t = detail.pop("vid"), detail.pop("t")
-            self._event(EventMessage(event=EventName.DROPPED, vid=vid, t=t, source=SOURCE,
-                                     detail=detail))
+            log.warning("dropped %d message(s) for %s, the last on %s: %s", detail["count"],
+                        reason, detail["key"], detail["detail"])
+            if self._emit_drops:
+                self._event(EventMessage(event=EventName.DROPPED, vid=vid, t=t, source=SOURCE,
+                                         detail=detail))
 
     def _publish(self, key: str, payload: bytes) -> None:
         self._outbox.append((key, payload))
@@ -523,6 +529,7 @@ class CoordinatorConfig:
     road: dict | None = None  # RoadParams as a dict (the policy's zone model); None: defaults
     security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
     plan_limits: PlanLimits | None = None  # the road's limits for plan_check (None: no params)
+    limits: LimitParams = field(default_factory=LimitParams)  # the bus's per-sender rate limits
 
     def __post_init__(self) -> None:
         if self.order not in ORDER_POLICIES:
@@ -556,7 +563,8 @@ class CoordinatorConfig:
 
 
 def _open_bus(endpoint: str, allow_remote: bool = False,
-              security: NodeSecurity | None = None, road: RoadParams | None = None) -> Bus:
+              security: NodeSecurity | None = None, road: RoadParams | None = None,
+              limits: LimitParams | None = None) -> Bus:
     # Imported here: the Zenoh bus is not needed (nor imported) by anything else in this module.
     from signalfree.common.zenoh_bus import NODE_CONNECT_RETRY_S, ZenohBus, recovery_for
     from signalfree.common.zenoh_config import client_config
@@ -565,7 +573,7 @@ def _open_bus(endpoint: str, allow_remote: bool = False,
     return ZenohBus.open(client_config(endpoint, allow_remote=allow_remote,
                                        security=security),
                          recovery_for(road.v_max_mps, road.ds_m, road.exit_step + 1),
-                         connect_retry_s=NODE_CONNECT_RETRY_S)
+                         connect_retry_s=NODE_CONNECT_RETRY_S, limits=limits or LimitParams())
 
 
 def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> int:
@@ -577,7 +585,8 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
     stop = stop if stop is not None else threading.Event()
     with SignalStop(on_signal=None) as signals:
         road = None if config.road is None else RoadParams(**config.road)
-        bus = _open_bus(config.endpoint, config.allow_remote, config.security, road)
+        bus = _open_bus(config.endpoint, config.allow_remote, config.security, road,
+                        config.limits)
         try:
             with Coordinator(bus, config.run_id, config.roster,
                              vanish_grace_s=config.vanish_grace_s,

@@ -32,7 +32,8 @@ def coordinator_config(args: argparse.Namespace, configuration):
     return CoordinatorConfig(endpoint=args.endpoint, run_id=args.run_id, roster=roster,
                              allow_remote=args.allow_remote,
                              security=node_security(args, COORDINATOR),
-                             plan_limits=PlanLimits.of(configuration.params))
+                             plan_limits=PlanLimits.of(configuration.params),
+                             limits=configuration.params.limits)
 
 
 def command(args: argparse.Namespace) -> int:

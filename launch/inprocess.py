@@ -66,7 +66,7 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
     # Every node on its own handle, under the access table of a secure run: what a node may not
     # say is dropped, as the router would (common/access.py).
     access = Access(run_id, default_nodes(v.vid for v in scenario.vehicles))
-    with InMemoryBus(access=access) as bus:
+    with InMemoryBus(access=access, limits=params.limits) as bus:
         def collect(key: str, payload: bytes) -> None:
             msg = decode_message(payload)
             if isinstance(msg, PlanMessage):

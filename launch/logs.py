@@ -44,7 +44,10 @@ or oversized is skipped and counted (``log.skipped`` by reason; plan topics also
 Plans are taken from the topics ``.../cav/<vid>/plan`` only (relayed copies on
 ``.../cav/<vid>/relay`` are not counted again), and the vid is the topic's. A payload there
 that does not decode (``recording.decode_payload``), is not a plan, or names another vid is
-skipped and counted in ``undecodable``. Topics are parsed by ``common/keys.parse_key``.
+skipped and counted in ``undecodable``. A plan whose pid is not the pid of its vehicle's first
+recorded announce is skipped and counted in ``wrong_pid`` (``log.skipped["wrong_pid"]``): the
+coordinator drops it for that reason, and a forged plan on a compromised vehicle's own key must
+not stand for what the vehicle did. Topics are parsed by ``common/keys.parse_key``.
 """
 
 from __future__ import annotations
@@ -58,7 +61,13 @@ from typing import Any
 
 from signalfree.common.errors import ConfigError, LogError
 from signalfree.common.keys import RunKeys, parse_key, split_topic
-from signalfree.common.messages import STATUS_EXIT, AssignMessage, EventMessage, PlanMessage
+from signalfree.common.messages import (
+    STATUS_EXIT,
+    AnnounceMessage,
+    AssignMessage,
+    EventMessage,
+    PlanMessage,
+)
 from signalfree.common.params import Params, RoadParams
 from signalfree.common.scenario import Scenario
 from signalfree.common.vocabulary import EventName
@@ -76,6 +85,10 @@ from signalfree.launch.recording import (
     metadata_values,
     part_path,
 )
+
+# a plan skipped because its pid is not the one its vehicle's first announce gave (as the
+# coordinator drops it: DropReason.WRONG_PID)
+SKIP_WRONG_PID = "wrong_pid"
 
 # one row per CAV and recorded step: the columns of RunLog.to_pandas()
 FRAME_COLUMNS = ("vid", "vtype", "direction", "order", "k", "s_m", "t_s", "v_mps", "soc",
@@ -101,6 +114,7 @@ class RunLog:
     metadata_note: str  # why scenario/params are missing; "" when both are there
     undecodable: int = 0
     duplicates: int = 0
+    wrong_pid: int = 0  # plans on a vehicle's key from another pid than its first announce
     start_ns: int | None = None
     end_ns: int | None = None
     plan_topics: dict[str, str] = field(default_factory=dict)  # vid -> topic
@@ -180,6 +194,7 @@ class RunLog:
                 counts[str(ev.detail.get("reason", "dropped"))] += (
                     n if isinstance(n, int) and not isinstance(n, bool) and n > 0 else 1)
         counts["undecodable_in_log"] += self.undecodable + self.undecodable_events
+        counts["wrong_pid_in_log"] += self.wrong_pid
         return {k: v for k, v in sorted(counts.items()) if v}
 
     def to_pandas(self):
@@ -255,7 +270,8 @@ def open_log(path: str | os.PathLike[str]) -> RunLog:
         reader.check_schema()  # a newer schema in the metadata: refused (exit 2)
         scenario, params, note = _load_metadata(reader.metadata())
         run = RunLog(reader.path, reader, {}, scenario, params, note)
-        seen: dict[str, set[int]] = {}
+        candidates: dict[str, list[PlanMessage]] = {}  # vid -> its key's plans, in log order
+        announced_pid: dict[str, int] = {}  # vid -> the pid of its first announce
         skipped: Counter = Counter()
         for rec in reader.messages():
             if run.start_ns is None:
@@ -277,6 +293,11 @@ def open_log(path: str | os.PathLike[str]) -> RunLog:
                 if assign.vid == parsed.vid:  # a replayed assignment repeats the first
                     run.assigned_orders.setdefault(assign.vid, assign.order)
                 continue
+            if parsed is not None and parsed.kind == "announce":
+                announce, _ = decode_payload(rec.payload)
+                if isinstance(announce, AnnounceMessage) and announce.vid == parsed.vid:
+                    announced_pid.setdefault(announce.vid, announce.pid)
+                continue
             vid = parsed.vid if parsed is not None and parsed.kind == "plan" else None
             if vid is None:
                 continue
@@ -286,12 +307,21 @@ def open_log(path: str | os.PathLike[str]) -> RunLog:
                 run.undecodable += 1  # undecodable, a newer schema, oversized, not its plan
                 skipped[reason or SKIP_UNDECODABLE] += 1
                 continue
-            ks = seen.setdefault(vid, set())
-            if msg.k in ks:
-                run.duplicates += 1
-                continue
-            ks.add(msg.k)
-            run.plans.setdefault(vid, []).append(msg)
+            candidates.setdefault(vid, []).append(msg)
+        for vid, plans in candidates.items():
+            ks: set[int] = set()
+            for msg in plans:
+                if announced_pid.get(vid, msg.pid) != msg.pid:
+                    # the coordinator's rule (wrong_pid): the first announce names the process
+                    # whose plans count; another's on the same key is forged, and not judged
+                    # (wherever it sits in the log: a forged plan may claim an earlier t)
+                    run.wrong_pid += 1
+                    skipped[SKIP_WRONG_PID] += 1
+                elif msg.k in ks:
+                    run.duplicates += 1
+                else:
+                    ks.add(msg.k)
+                    run.plans.setdefault(vid, []).append(msg)
         for plans in run.plans.values():
             plans.sort(key=lambda m: m.k)
         run.skipped = dict(sorted(skipped.items()))

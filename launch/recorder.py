@@ -63,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 from signalfree.common.bus import Bus, Handle
+from signalfree.common.drop_tally import DropTally
 from signalfree.common.errors import (
     ConfigError,
     LogError,
@@ -74,6 +75,7 @@ from signalfree.common.messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,
     STATUS_EXIT,
+    AnnounceMessage,
     EventMessage,
     PlanMessage,
     message_stamp,
@@ -136,6 +138,7 @@ class Recorder:
         self._cond = threading.Condition(threading.RLock())  # RLock: signal handlers notify
         self._counts: dict[str, int] = {}
         self._exited: set[str] = set()
+        self._pids: dict[str, int] = {}  # vid -> the pid of its first announce
         self._vanished: set[str] = set()
         self._ended_before = set(ended)  # CAVs whose end an earlier recorder saw
         self._on_disk = on_disk  # (topic, sequence) an earlier part already holds
@@ -147,6 +150,9 @@ class Recorder:
         self._sub: Handle | None = None
         self._token: Handle | None = None
         self.dropped_after_stop = 0
+        # the warnings about payloads readers skip: one line per reason per interval, with its
+        # count, so a flood of junk is not a flood of log lines (common/drop_tally.py)
+        self._skips = DropTally()
 
     # -- lifecycle ---------------------------------------------------------------------
     def start(self) -> None:
@@ -168,6 +174,19 @@ class Recorder:
         with self._cond:
             self._recording = False
             self._cond.notify_all()
+            due = self._skips.flush()
+        self._warn_skipped(due)
+
+    def _skipped(self, reason: str, what: str) -> None:
+        with self._cond:
+            due = self._skips.add(reason, {"what": what})
+        self._warn_skipped(due)
+
+    @staticmethod
+    def _warn_skipped(due: list) -> None:
+        for reason, detail in due:
+            log.warning("recorded %d payload(s) that readers skip (%s), the last %s",
+                        detail["count"], reason, detail["what"])
 
     def __enter__(self) -> Recorder:
         self.start()
@@ -188,23 +207,25 @@ class Recorder:
                 self.skipped_on_disk += 1
             return
         wall = self._wall_ns()
-        kind, t_ns, exit_vid, vanished_vid = UNDECODABLE, None, None, None
+        kind, t_ns, exit_vid, vanished_vid, announced = UNDECODABLE, None, None, None, None
         stamp = self._relay_stamp(key, payload)
         msg, reason = (None, None) if stamp is not None else decode_payload(payload)
         if stamp is not None:  # a relayed copy: only its kind and t are needed
             kind, t_ns = stamp
         elif msg is None:
-            log.warning("recording a payload on %s that readers skip: %s", key, reason)
+            self._skipped(str(reason), f"on {key}")
         else:
             t_ns = _sim_ns(getattr(msg, "t", None))
             if t_ns is None:
-                log.warning("recording a %s on %s with an unusable t=%r as undecodable",
-                            msg.KIND, key, getattr(msg, "t", None))
+                self._skipped("unusable_t", f"a {msg.KIND} on {key} with t="
+                                            f"{getattr(msg, 't', None)!r}, recorded as undecodable")
             else:
                 kind = msg.KIND
                 if (isinstance(msg, PlanMessage) and msg.status == STATUS_EXIT
                         and key == self.keys.plan(msg.vid)):
                     exit_vid = msg.vid
+                elif isinstance(msg, AnnounceMessage) and key == self.keys.announce(msg.vid):
+                    announced = msg
                 elif (isinstance(msg, EventMessage) and msg.event == EventName.VANISHED
                         and msg.source == COORDINATOR and key == self.keys.event()):
                     vanished_vid = msg.vid
@@ -222,7 +243,11 @@ class Recorder:
             self._writer.write(key, payload, publish_time_ns=publish_ns, log_time_ns=log_ns,
                                sequence=sequence)
             self._counts[kind] = self._counts.get(kind, 0) + 1
-            if exit_vid is not None:
+            if announced is not None:
+                self._pids.setdefault(announced.vid, announced.pid)
+            # an exit from another process than the announced one (a forged exit on a
+            # compromised vehicle's key) is recorded, but does not end that vehicle's trip
+            if exit_vid is not None and self._pids.get(exit_vid, msg.pid) == msg.pid:
                 self._exited.add(exit_vid)
             if vanished_vid is not None:
                 self._vanished.add(vanished_vid)

@@ -135,6 +135,9 @@ class RunConfig:
     start_lead_s: float = DEFAULT_LEAD_S  # [s sim] an agent starts this far before admission
     # benchmarks: called with the AgentSupervisor on every turn of the launcher's loop
     observer: object = None
+    # benchmarks/attacks.py: called with the routers' endpoints once they listen, before any
+    # node starts (an attacker joins there; with ``credentials`` it may hold a vehicle's)
+    on_routers: object = None
     sources: dict = field(default_factory=dict)  # configuration.Configuration.sources
     secure: bool = SECURE_DEFAULT  # credentials, access control and TLS (common/zenoh_security)
     credentials: Path | None = None  # a materials folder to use; None: new ones per run
@@ -437,6 +440,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
     with materials_dir, _open_mesh(config, stats, materials) as mesh, \
             ZenohBus.open(client_config(mesh.hub.endpoint, security=security(LAUNCHER))) as bus:
         router = mesh.hub  # the coordinator's, the recorder's and this process's router
+        if config.on_routers is not None:
+            config.on_routers(list(mesh.endpoints))
         agent_endpoints = _agent_endpoints(mesh, sc)
         bus.watch_liveliness(keys.everything(), watch.token, watch.gone)
         bus.subscribe(keys.all_plans(), watch.plan)
@@ -468,7 +473,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                           order=config.order,
                                           road=params.to_dict()["road"],
                                           security=security(COORDINATOR),
-                                          plan_limits=PlanLimits.of(params))
+                                          plan_limits=PlanLimits.of(params),
+                                          limits=params.limits)
             _start_coordinator(ctx, procs, coord_cfg, watch, keys)
             # real time: sim time 0 a little after now, so the first agents are up by then
             epoch = time.time() + START_MARGIN_WALL_S if config.realtime else 0.0

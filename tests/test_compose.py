@@ -108,30 +108,67 @@ def test_services_and_their_connections(services):
 def test_two_hosts_each_with_its_router_and_nodes(two_host):
     """Host A: router-a, recorder, coordinator, v01-v10; host B: router-b (linked to
     router-a), v11-v20. A node is on its host's network only and connects to the router
-    there; only the routers share the network between the hosts."""
+    there; only the routers share the network between the hosts. Every link is TLS with the
+    run's credentials, and each container mounts only its own node's secrets."""
     host_a = {"recorder", "coordinator"} | {f"agent-v{i:02d}" for i in range(1, 11)}
     host_b = {f"agent-v{i:02d}" for i in range(11, N_AGENTS + 1)}
     assert set(two_host) == {"router-a", "router-b"} | host_a | host_b
-    listen = ["signalfree", "router", "--listen", "tcp/0.0.0.0:7447", "--allow-remote"]
-    assert two_host["router-a"]["command"] == listen
-    assert two_host["router-b"]["command"] == listen + ["--connect", "tcp/router-a:7447"]
+    listen = ["signalfree", "router", "--listen", "tls/0.0.0.0:7447", "--allow-remote"]
+    creds = ["--credentials", "/creds"]
+    assert two_host["router-a"]["command"] == listen + creds
+    assert two_host["router-b"]["command"] == listen + ["--connect", "tls/router-a:7447"] + creds
     assert set(two_host["router-a"]["networks"]) == {"host-a", "wan"}
     assert set(two_host["router-b"]["networks"]) == {"host-b", "wan"}
     assert two_host["router-b"]["depends_on"]["router-a"]["condition"] == "service_healthy"
+    for router in ("router-a", "router-b"):
+        assert mounts(two_host[router]) == {"manifest.json", "ca.pem", "router",
+                                            "nodes/router"}
     for host, names in (("a", host_a), ("b", host_b)):
         for name in names:
             service = two_host[name]
             command = service["command"]
             assert set(service["networks"]) == {f"host-{host}"}, name
-            assert command[command.index("--endpoint") + 1] == f"tcp/router-{host}:7447", name
+            assert command[command.index("--endpoint") + 1] == f"tls/router-{host}:7447", name
             assert "--allow-remote" in command
             assert command[command.index("--run-id") + 1] == "two-host"
+            assert command[command.index("--credentials") + 1] == "/creds", name
             assert service["depends_on"][f"router-{host}"]["condition"] == "service_healthy"
             assert "ports" not in service
+            node = name.removeprefix("agent-")
+            assert mounts(service) == {"manifest.json", "ca.pem", f"nodes/{node}"}, name
     for name in host_a | host_b:
         if name.startswith("agent-"):
             command = two_host[name]["command"]
             assert command[command.index("--vid") + 1] == name.removeprefix("agent-")
+
+
+def mounts(service: dict) -> set[str]:
+    """What a service mounts of the materials folder, relative to /creds."""
+    return {v["target"].removeprefix("/creds/") for v in service.get("volumes", [])
+            if v["target"].startswith("/creds/")}
+
+
+def test_the_two_host_credentials_are_the_documented_command_s(tmp_path, two_host):
+    """Every file the layout mounts is one that the command in its header makes, and the
+    nodes the layout runs are the ones the materials name."""
+    from signalfree.common.zenoh_security import check_node, check_router, load_materials
+
+    header = TWO_HOST_FILE.read_text()
+    line = next(ln for ln in header.splitlines() if "signalfree credentials" in ln)
+    argv = line.lstrip("# ").split()[1:]
+    folder = tmp_path / "creds"
+    argv[argv.index("--out") + 1] = str(folder)
+    code = cli.main(argv)
+    assert code == 0
+    for name, service in two_host.items():
+        for v in service.get("volumes", []):
+            if v["target"].startswith("/creds/"):
+                source = folder / v["target"].removeprefix("/creds/")
+                assert source.exists(), (name, source)
+    materials = load_materials(folder)
+    check_router(materials)
+    for name in ("coordinator", "recorder", *(f"v{i:02d}" for i in range(1, N_AGENTS + 1))):
+        check_node(materials.node(name))
 
 
 @pytest.mark.parametrize("file, service", [

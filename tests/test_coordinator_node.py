@@ -458,7 +458,8 @@ def test_main_runs_until_sigterm_and_closes_everything(monkeypatch) -> None:
 
         @classmethod
         def open(cls, config: object, recovery: object = None,
-                 connect_retry_s: float = 0.0) -> "FakeZenohBus":
+                 connect_retry_s: float = 0.0, limits: object = None) -> "FakeZenohBus":
+            assert limits is not None  # the node's rate limits reach its bus
             return cls(config)
 
         def __getattr__(self, name: str):

@@ -51,3 +51,28 @@ def test_real_zenoh_counts_it_too():
         pub.publish(KEYS.plan("v1"), BIG)
         assert too_big.wait(20)
         assert got == [] and sub.oversized == {KEYS.plan("v1"): 1}
+
+
+def test_the_router_refuses_a_huge_message_and_the_link_goes_on():
+    # a 4 MB payload used to stall every link it crossed; the router now drops it on entry
+    # (zenoh_config.ROUTER_MAX_MESSAGE_BYTES) and what the sender says next still arrives
+    from signalfree.common.zenoh_config import ROUTER_MAX_MESSAGE_BYTES
+
+    with open_router() as router, ZenohBus.open(client_config(router.endpoint)) as sub, \
+            ZenohBus.open(client_config(router.endpoint)) as pub:
+        got, too_big, after = [], [], threading.Event()
+
+        def on_plan(key, payload):
+            got.append(len(payload))
+            after.set()
+
+        sub.subscribe(KEYS.plan("v1"), on_plan, lambda k, n: too_big.append(n))
+        sub.liveliness_token(KEYS.alive("v1"))
+        seen = threading.Event()
+        pub.watch_liveliness(KEYS.alive("v1"), lambda _: seen.set(), lambda _: None)
+        assert seen.wait(20)
+        pub.publish(KEYS.plan("v1"), b"x" * (ROUTER_MAX_MESSAGE_BYTES + 1))
+        pub.publish(KEYS.plan("v1"), BIG)  # above the bus's limit, below the router's
+        pub.publish(KEYS.plan("v1"), b"ok")
+        assert after.wait(20)
+        assert got == [2] and too_big == [len(BIG)]

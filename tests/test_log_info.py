@@ -153,6 +153,34 @@ def test_open_log_skips_and_counts_bad_plans(tmp_path, small_log):
         assert "no 'scenario' and 'params' metadata" in run_log.metadata_note
 
 
+def test_a_plan_from_another_pid_than_the_announce_is_skipped(tmp_path, small_log):
+    # a compromised vehicle's second process forges plans on its own key: the first announce
+    # names the process whose plans count, as the coordinator's wrong_pid rule does
+    from dataclasses import replace
+
+    from signalfree.common.messages import AnnounceMessage
+
+    keys = RunKeys("pid")
+    path = tmp_path / "forged.mcap"
+    with open_log(small_log) as good:
+        genuine = good.plans["v01"][:3]
+    pid = genuine[0].pid
+    forged = replace(genuine[2], k=79, pid=pid + 1)
+    with LogWriter(path, clock=lambda: 0.0) as w:
+        w.write(keys.plan("v01"), forged.encode(), 0, 0)  # claims a time before the announce
+        w.write(keys.announce("v01"), AnnounceMessage("v01", genuine[0].vtype,
+                genuine[0].direction, genuine[0].t, genuine[0].v, pid).encode(), 1, 1)
+        w.write(keys.plan("v01"), replace(genuine[1], pid=pid + 1).encode(), 1, 1)
+        for i, plan in enumerate(genuine):
+            w.write(keys.plan("v01"), plan.encode(), 2 + i, 2 + i)
+    with open_log(path) as run_log:
+        assert [m.k for m in run_log.plans["v01"]] == [0, 1, 2]
+        assert all(m.pid == pid for m in run_log.plans["v01"])
+        assert run_log.wrong_pid == 2 and run_log.skipped == {"wrong_pid": 2}
+        assert run_log.duplicates == 0
+        assert run_log.dropped_counts() == {"wrong_pid_in_log": 2}
+
+
 def test_open_log_errors(tmp_path):
     with pytest.raises(ConfigError):
         open_log(tmp_path / "missing.mcap")

@@ -332,3 +332,28 @@ def test_relayed_copies_are_stamped_without_a_full_decode(tmp_path: Path, monkey
         got = sorted((m.log_time_ns, m.topic, m.payload) for m in log.messages())
     assert got == [(ns(4.0), KEYS.relay("v4"), gone), (ns(15.0), KEYS.relay("v2"), b"junk"),
                    (ns(15.0), KEYS.relay("v2"), out)]
+
+
+def test_a_forged_exit_from_another_pid_does_not_end_the_trip(tmp_path):
+    # a compromised vehicle's second process says it has left: the recorder must keep
+    # recording until the announced process's own exit plan
+    from signalfree.common.bus import InMemoryBus
+    from signalfree.common.keys import RunKeys
+    from signalfree.common.messages import AnnounceMessage, PlanMessage
+    from signalfree.launch.recorder import Recorder
+    from signalfree.launch.recording import LogWriter
+
+    keys = RunKeys("fx")
+
+    def exit_plan(pid):
+        return PlanMessage("v1", 1, "N", "cv", 80, 20.0, 10.0, 1.0, 0.0, None, (), (), 1.0,
+                           "exit", pid).encode()
+
+    with InMemoryBus() as bus, LogWriter(tmp_path / "x.mcap") as log, \
+            Recorder(bus, keys, log) as rec:
+        bus.publish(keys.announce("v1"),
+                    AnnounceMessage("v1", "cv", "N", 0.0, 10.0, 7).encode())
+        bus.publish(keys.plan("v1"), exit_plan(8))
+        assert rec.exits == 0
+        bus.publish(keys.plan("v1"), exit_plan(7))
+        assert rec.exits == 1

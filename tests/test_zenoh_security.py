@@ -236,3 +236,31 @@ def test_the_acl_denies_by_default_and_names_every_node():
     v1_keys = {k for r in acl["rules"] if r["id"].startswith("s0-publish")
                for k in r["key_exprs"]}
     assert f"sf/{RUN}/cav/v1/plan" in v1_keys and f"sf/{RUN}/cav/v1/assign" not in v1_keys
+
+
+def test_a_secure_mesh_links_its_routers_and_keeps_the_rules(tmp_path):
+    # run --secure --routers N: routers know each other by their certificate's common name
+    # (zenoh carries no user name on a router-to-router link); a vehicle on a spoke still
+    # says only its own keys
+    from signalfree.launch.mesh import open_mesh
+
+    materials = create_materials(tmp_path, RUN, ["v1", "v2"], tls=True)
+    with open_mesh(2, RUN, security=materials) as mesh:
+        hub, spoke = mesh.routers
+        with open_as(hub, materials, COORDINATOR) as coord, \
+                open_as(spoke, materials, "v1") as v1, open_as(spoke, materials, "v2") as v2:
+            at_coord, at_v1 = Inbox(), Inbox()
+            coord.subscribe(KEYS.all_plans(), at_coord)
+            v1.subscribe(KEYS.assign("v1"), at_v1)
+            v1.liveliness_token(KEYS.alive("v1"))
+            coord.liveliness_token(KEYS.coordinator_alive())
+            ready(coord, KEYS.alive("v1"))
+            ready(v2, KEYS.coordinator_alive())
+            forge(v2, KEYS.assign("v1"))
+            forge(v2, KEYS.plan("v1"))
+            v2.publish(KEYS.plan("v2"), b"v2 own")
+            coord.publish(KEYS.assign("v1"), b"genuine assign")
+            assert (KEYS.plan("v1"), b"forged") not in at_coord.wait_for(KEYS.plan("v2"),
+                                                                         b"v2 own")
+            assert at_v1.wait_for(KEYS.assign("v1"), b"genuine assign") == [
+                (KEYS.assign("v1"), b"genuine assign")]

@@ -17,8 +17,9 @@ process (``signalfree.launch.inprocess``). Its life:
    the MPC, publishes the plan of step k (state at k, predictions from k), and applies the first
    input to the plant. At k = (L+S)/Δs it publishes its exit state (status ``exit``) and is done.
 
-Messages that do not decode, carry another schema, or come from an unexpected sender are
-dropped with a logged warning and counted in ``dropped``.
+Messages that do not decode, carry another schema, come from an unexpected sender, or exceed
+the bus's size or rate limits are dropped and counted in ``dropped``, and logged and published
+as ``dropped`` events at most once per reason per interval (``common/drop_tally.py``).
 
 Use (in-process)::
 
@@ -111,9 +112,9 @@ class AgentCore:
         readiness: whoever sees the token knows the subscriptions are in place)."""
         vid = self.spec.vid
         self._handles.append(self.bus.subscribe(self.keys.assign(vid), self._on_assign,
-                                                self._on_oversized))
+                                                self._on_oversized, self._on_limited))
         self._handles.append(subscribe_timed(self.bus, self.keys.relay(vid), self._on_relay,
-                                             self._on_oversized))
+                                             self._on_oversized, self._on_limited))
         self._token = self.bus.liveliness_token(self.keys.alive(self.spec.vid))
 
     def announce(self) -> None:
@@ -135,18 +136,23 @@ class AgentCore:
         at most one per reason per interval, with its count (``common/drop_tally.py``)."""
         with self.changed:  # handlers run on several threads; the lock is re-entrant
             self.stats.dropped[reason] += 1
-            if self.stats.dropped[reason] <= 3:  # a flood is counted, not logged line by line
-                log.warning("%s: dropped a message (%s): %s", self.spec.vid, reason, detail)
             self._drop_events(self._tally.add(reason, {"detail": detail[:200]}))
 
     def _drop_events(self, due) -> None:
-        for _, detail in due:
+        """One log line and one event per reason per interval (a flood is counted, not logged
+        line by line)."""
+        for reason, detail in due:
+            log.warning("%s: dropped %d message(s) for %s, the last: %s", self.spec.vid,
+                        detail["count"], reason, detail["detail"])
             self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
                 EventName.DROPPED, self.spec.vid, self.ctl.state.t_s, self.spec.vid,
                 detail).encode())
 
     def _on_oversized(self, key: str, size: int) -> None:
         self._drop(DropReason.OVERSIZED, f"{size} bytes on {self.keys.strip(key)}")
+
+    def _on_limited(self, key: str) -> None:
+        self._drop(DropReason.RATE_LIMITED, f"above the rate limit on {self.keys.strip(key)}")
 
     def _on_assign(self, key: str, payload: bytes) -> None:
         try:
@@ -363,7 +369,7 @@ def main(config: AgentConfig) -> int:
     with ZenohBus.open(client_config(config.endpoint, allow_remote=config.allow_remote,
                                      security=config.security),
                        recovery_for(road.v_max_mps, road.ds_m, road.exit_step + 1),
-                       connect_retry_s=NODE_CONNECT_RETRY_S) as zbus:
+                       connect_retry_s=NODE_CONNECT_RETRY_S, limits=params.limits) as zbus:
         realtime = config.realtime is not None
         bus = channel_for(zbus, keys, spec.vid, config.network, realtime=config.realtime)
         core = AgentCore(bus, keys, spec, params, realtime=realtime, mpc=mpc)

@@ -1,0 +1,372 @@
+"""Issue 12's attacks, replayed against a run from an outside Zenoh session.
+
+Two attackers, each against a deterministic ``--secure`` run (``launch/run.py``; the run's
+``on_routers`` hook hands the attacker the routers' endpoints once they listen):
+
+- **outsider**: no credentials of the run. It tries to connect four ways (plain TCP to the TLS
+  port; TLS without a client certificate; a vehicle's name with a wrong password; a complete
+  set of another run's credentials) and, where one connects, sends every forged message.
+  Every attempt must be refused at connect, and the run's applied states must be bit-identical
+  to an unattacked run of the same scenario (the in-process run, which is).
+- **insider**: one vehicle's own credentials (a compromised vehicle, ``--attacker VID``; the
+  genuine agent of that vehicle runs too). It sends the forged messages: an ``assign`` to
+  every agent, relayed predecessor exits and histories, plans with a victim's pid, an exit and
+  a plan at k = 79 on every other vehicle's key (refused by the router's ACL), the same on its
+  own keys, the 19-byte ``{"kind": "plan", "schema": 2}``, payloads of 0.5 MB (above the
+  bus's 256 KiB: counted ``oversized`` by the nodes), 4 MB and 19 MB (above the router's
+  1 MiB: dropped where they enter it), then floods its own plan key from a separate
+  process, as fast as one Python process can. The other vehicles must show 0 violations, every
+  process must exit 0, the log must stay readable and auditable, and the summary counts what
+  the coordinator refused. What the router's ACL refuses is dropped there, unseen by any node,
+  so it is not counted in the summary.
+
+Prints each attempt's outcome, the flood's rate [messages/s], and the wall time of the run
+with and without the flood (the same scenario, plain ``--secure`` run first).
+
+Run: ``python benchmarks/attacks.py [--vehicles N] [--attacker VID] [--flood-s S]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+
+from signalfree.common.errors import ConfigError, SignalfreeError
+from signalfree.common.keys import RunKeys
+from signalfree.common.messages import AssignMessage, PlanMessage
+from signalfree.common.params import Params
+from signalfree.common.scenario import generate
+from signalfree.common.zenoh_bus import ZenohBus
+from signalfree.common.zenoh_config import client_config, client_config_dict, to_zenoh
+from signalfree.common.zenoh_security import create_materials, load_materials
+
+SIXTEEN = msgspec.msgpack.encode({"kind": "plan", "schema": 2})  # the issue's tiny killer
+# above the bus's limit (counted by the nodes), and above the router's (dropped on entry)
+OVERSIZED_BYTES = (512_000, 4_000_000, 19_000_000)
+FORGED_PID = 4242  # a pid no agent has; the ACL refuses by key, whatever the payload says
+
+
+def _plan(vid: str, k: int, status: str = "optimal", *, t: float = 10.0, v: float = 10.0,
+          pid: int = FORGED_PID, n: int = 3) -> PlanMessage:
+    preds = tuple(t + i for i in range(n)) if status != "exit" else ()
+    energy = tuple(0.5 * 1200 * v * v for _ in preds)
+    return PlanMessage(vid, 1, "N", "cv", k, t, v, 0.0, 0.0, None, preds, energy, 1.0, status,
+                       pid)
+
+
+def forged_messages(keys: RunKeys, vids: list[str], attacker: str | None,
+                    exit_step: int) -> list[tuple[str, str, bytes]]:
+    """(name, key, payload) of every forged message of the issue, aimed at every vehicle
+    (and, for an insider, at its own keys too)."""
+    out: list[tuple[str, str, bytes]] = []
+    others = [v for v in vids if v != attacker]
+    for i, vid in enumerate(others):
+        pred = others[i - 1] if i else others[-1]
+        out += [
+            ("forged assign", keys.assign(vid),
+             AssignMessage(vid, 1, "N", 0.0, None, None, None).encode()),
+            ("forged relay of a predecessor exit", keys.relay(vid),
+             _plan(pred, exit_step, "exit").encode()),
+            ("forged relay of a predecessor history", keys.relay(vid),
+             _plan(pred, 5, t=1e6).encode()),
+            ("forged plan with the victim's pid", keys.plan(vid),
+             _plan(vid, 3, t=math.nan, v=math.nan).encode()),
+            ("forged exit", keys.plan(vid), _plan(vid, exit_step, "exit").encode()),
+            ("forged plan at k=79", keys.plan(vid), _plan(vid, exit_step - 1).encode()),
+            ("19-byte foreign schema", keys.plan(vid), SIXTEEN),
+        ]
+    own = [attacker] if attacker else others[:1]
+    for vid in own:
+        out += [
+            ("own key: plan with NaN", keys.plan(vid), _plan(vid, 3, t=math.nan).encode()),
+            ("own key: forged exit", keys.plan(vid), _plan(vid, exit_step, "exit").encode()),
+            ("own key: plan at k=79", keys.plan(vid), _plan(vid, exit_step - 1).encode()),
+            ("own key: 19-byte foreign schema", keys.plan(vid), SIXTEEN),
+        ]
+        out += [(f"own key: {n / 1e6:g} MB payload", keys.plan(vid), b"\0" * n)
+                for n in OVERSIZED_BYTES]
+    return out
+
+
+# -- the outsider ----------------------------------------------------------------------------
+@dataclass
+class Attempt:
+    how: str
+    refused: bool
+    detail: str = ""
+
+
+def outsider_configs(endpoint: str, materials, victim: str, scratch: Path) -> list:
+    """(how, zenoh config dict) of every way an outsider tries to connect."""
+    configs = [("plain TCP to the TLS port, no credentials",
+                client_config_dict(endpoint.replace("tls/", "tcp/")))]
+    if materials is None:
+        return configs
+    no_cert = client_config_dict(endpoint, security=materials.node(victim))
+    tls = no_cert["transport"]["link"]["tls"]
+    del tls["connect_certificate"], tls["connect_private_key"]
+    configs.append(("TLS without a client certificate", no_cert))
+    wrong = client_config_dict(endpoint, security=materials.node(victim))
+    wrong["transport"]["auth"]["usrpwd"]["password"] = "not-the-password"
+    configs.append((f"{victim}'s name and certificate, a wrong password", wrong))
+    other = create_materials(scratch / "another-run", materials.run_id, [victim], tls=True)
+    configs.append(("a complete set of another run's credentials",
+                    client_config_dict(endpoint, security=other.node(victim))))
+    return configs
+
+
+def outsider(endpoint: str, materials, keys: RunKeys, vids: list[str], exit_step: int,
+             scratch: Path) -> list[Attempt]:
+    """Try every way in; send every forged message where one works."""
+    attempts = []
+    for how, config in outsider_configs(endpoint, materials, vids[0], scratch):
+        try:
+            bus = ZenohBus.open(to_zenoh(config))
+        except ConfigError as exc:
+            attempts.append(Attempt(how, True, str(exc).splitlines()[0][:120]))
+            continue
+        with bus:
+            for _, key, payload in forged_messages(keys, vids, None, exit_step):
+                bus.publish(key, payload)
+        attempts.append(Attempt(how, False, "connected; every forged message sent"))
+    return attempts
+
+
+# -- the insider -----------------------------------------------------------------------------
+FLOOD_CODE = """
+import sys, threading, time, zenoh
+from signalfree.common.zenoh_config import client_config
+from signalfree.common.zenoh_security import load_materials
+endpoint, folder, vid, key, assign_key, seconds = sys.argv[1:7]
+sec = load_materials(folder, node=vid).node(vid)
+with zenoh.open(client_config(endpoint, security=sec)) as s:
+    assigned = threading.Event()
+    sub = s.declare_subscriber(assign_key, lambda sample: assigned.set())
+    if not assigned.wait(300):
+        sys.exit("the flood never saw its vehicle's assignment")
+    sys.stdin.readline()  # "go": the forged messages are out
+    pub = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
+    payload, n = b"flood", 0
+    t0 = time.perf_counter()
+    end = t0 + float(seconds)
+    while True:
+        for _ in range(1000):
+            pub.put(payload)
+        n += 1000
+        if time.perf_counter() >= end:
+            break
+    print(n, time.perf_counter() - t0, flush=True)
+"""
+
+
+def start_flood(endpoint: str, folder: Path, vid: str, keys: RunKeys,
+                seconds: float) -> subprocess.Popen:
+    """A separate process that, once it sees ``vid``'s assignment (the run is under way) and
+    reads a line on its stdin (the go), puts tiny payloads on ``vid``'s plan key with ``vid``'s credentials as fast as it can for
+    ``seconds``; its stdout is ``<messages> <seconds>``. The publisher drops what its queue
+    cannot take (``CongestionControl.DROP``), so it sends as fast as Python can call put."""
+    return subprocess.Popen([sys.executable, "-c", FLOOD_CODE, endpoint, str(folder), vid,
+                             keys.plan(vid), keys.assign(vid), str(seconds)],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def flood_rate(proc: subprocess.Popen) -> tuple[int, float]:
+    """(messages, seconds) the flood process reports; SignalfreeError if it failed."""
+    out, err = proc.communicate(timeout=900)
+    try:
+        n, s = out.split()
+        return int(n), float(s)
+    except ValueError:
+        raise SignalfreeError(f"the flood failed (exit {proc.returncode}): "
+                              f"{err.strip()[-300:]}") from None
+
+
+@dataclass
+class Insider:
+    """A compromised vehicle's second session: every forged message once its own genuine
+    assignment is seen (the run is under way), then, if asked, a flood of its plan key."""
+
+    folder: Path
+    vid: str
+    keys: RunKeys
+    vids: list[str]
+    exit_step: int
+    flood_s: float = 0.0
+    sent: int = 0
+    flood: tuple[int, float] | None = None
+    errors: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._thread: threading.Thread | None = None
+
+    def on_routers(self, endpoints: list[str]) -> None:
+        self._thread = threading.Thread(target=self._attack, args=(endpoints[0],),
+                                        daemon=True)
+        self._thread.start()
+
+    def _attack(self, endpoint: str) -> None:
+        sec = load_materials(self.folder, node=self.vid).node(self.vid)
+        assigned = threading.Event()
+        # started now: it takes a while to start, and floods from the assignment on
+        flood = (start_flood(endpoint, self.folder, self.vid, self.keys, self.flood_s)
+                 if self.flood_s > 0 else None)
+        try:
+            with ZenohBus.open(client_config(endpoint, security=sec)) as bus:
+                bus.subscribe(self.keys.assign(self.vid), lambda k, p: assigned.set())
+                if not assigned.wait(300):
+                    self.errors.append("never saw its own assignment")
+                    return
+                for _, key, payload in forged_messages(self.keys, self.vids, self.vid,
+                                                       self.exit_step):
+                    bus.publish(key, payload)
+                    self.sent += 1
+            if flood is not None:
+                flood.stdin.write("go\n")
+                flood.stdin.flush()
+                self.flood = flood_rate(flood)
+        except SignalfreeError as exc:
+            self.errors.append(str(exc))
+        finally:
+            if flood is not None and flood.poll() is None:
+                flood.kill()
+                flood.wait()
+
+    def join(self) -> None:
+        if self._thread is not None:
+            self._thread.join(600)
+
+
+# -- the script --------------------------------------------------------------------------------
+def applied(plans: dict) -> dict:
+    return {vid: [(m.k, m.t, m.v, m.fuel_g, m.elec_J, m.soc, m.pred_t, m.pred_E, m.status)
+                  for m in sorted(ms, key=lambda m: m.k)] for vid, ms in plans.items()}
+
+
+def logged_plans(path: Path) -> dict:
+    from signalfree.launch.logs import open_log
+
+    with open_log(path) as run:
+        return dict(run.plans)
+
+
+def others_violations(summary: dict, attacker: str) -> list:
+    """The safety violations that do not name the attacker's vehicle."""
+    return [v for v in summary["safety"]["violations"]
+            if json.dumps(attacker) not in json.dumps(v, default=str)]
+
+
+def audited(path: Path) -> dict:
+    """``signalfree audit``'s result on the log (it must read it)."""
+    from signalfree.launch.log_audit import audit
+    from signalfree.launch.logs import open_log
+
+    with open_log(path) as run:
+        return audit(run)
+
+
+def run_once(sc, params, out: Path, run_id: str, **kw) -> tuple[dict, int, float]:
+    from signalfree.launch.run import RunConfig, main
+
+    t0 = time.perf_counter()
+    summary, code = main(RunConfig(sc, params, out, run_id, progress=False, secure=True,
+                                   timeout_s=600, **kw))
+    return summary, code, time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicles", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--attacker", default=None, help="the compromised vehicle (default: last)")
+    ap.add_argument("--flood-s", type=float, default=None,
+                    help="how long the insider floods [s wall] (default: twice the "
+                         "unattacked run's wall time, so it outlasts the run)")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="write the logs and credentials here (default: a temporary folder)")
+    args = ap.parse_args()
+    from signalfree.launch.inprocess import run_inprocess
+
+    params = Params()
+    sc = generate(args.vehicles, 700, args.seed, "mixed", params.road, params.body)
+    vids = [v.vid for v in sc.vehicles]
+    attacker = args.attacker or vids[-1]
+    exit_step = params.road.exit_step
+    reference = applied(run_inprocess(sc, params).plans)
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = Path(scratch) if args.keep is None else args.keep
+        tmp.mkdir(parents=True, exist_ok=True)
+        # 1. the outsider against a secure run
+        keys = RunKeys("atk-out")
+        attempts: list[Attempt] = []
+        folder = tmp / "creds-out"
+        materials = create_materials(folder, keys.run_id, vids, tls=True)
+
+        def outside_with_names(endpoints: list[str]) -> None:
+            attempts.extend(outsider(endpoints[0], materials, keys, vids, exit_step, tmp))
+
+        summary, code, wall = run_once(sc, params, tmp / "out.mcap", keys.run_id,
+                                       credentials=folder, on_routers=outside_with_names)
+        same = applied(logged_plans(tmp / "out.mcap")) == reference
+        print(f"outsider, secure run: exit {code}, {wall:.1f} s wall, applied states "
+              f"bit-identical to the unattacked run: {same}")
+        for a in attempts:
+            print(f"  {'refused at connect' if a.refused else 'CONNECTED'}: {a.how} ({a.detail})")
+
+        # 2. the insider: a plain secure run, then the same with every forged message, then
+        # with the flood too (each with its own credentials folder: a run's own materials)
+        walls: dict[str, float] = {}
+        for label, flood_s in (("unattacked", None), ("forged messages", 0.0),
+                               ("forged messages + flood", args.flood_s)):
+            if flood_s is None and walls:
+                flood_s = 2 * walls["unattacked"] + 10
+            keys = RunKeys(f"atk-{len(walls)}")
+            folder = tmp / f"creds-{len(walls)}"
+            create_materials(folder, keys.run_id, vids, tls=True)
+            insider = None
+            hook = {}
+            if flood_s is not None:
+                insider = Insider(folder, attacker, keys, vids, exit_step, flood_s=flood_s)
+                hook = {"on_routers": insider.on_routers}
+            out = tmp / f"in-{len(walls)}.mcap"
+            summary, code, wall = run_once(sc, params, out, keys.run_id, credentials=folder,
+                                           **hook)
+            walls[label] = wall
+            if insider is not None:
+                insider.join()
+            report = audited(out)
+            others = others_violations(summary, attacker)
+            completed = [v for v, ms in logged_plans(out).items()
+                         if any(m.status == "exit" and m.k == exit_step for m in ms)]
+            print(f"insider ({attacker}'s credentials), {label}: exit {code}, {wall:.1f} s "
+                  f"wall, violations among the other CAVs {len(others)}, all violations "
+                  f"{len(summary['safety']['violations'])}, CAVs completed "
+                  f"{len(completed)}/{len(vids)}, agent exit codes "
+                  f"{summary['run']['agent_exitcodes'] or 'all 0'}, audit read the log: "
+                  f"{report['n_vehicles']} vehicles")
+            print(f"  dropped (the summary's count): {summary['dropped_messages']}")
+            for v in summary["safety"]["violations"][:6]:
+                print(f"  violation: {json.dumps(v, default=str)[:300]}")
+            if insider is not None:
+                print(f"  forged messages sent: {insider.sent}; errors: {insider.errors or '-'}")
+                if insider.flood is not None:
+                    n, s = insider.flood
+                    print(f"  flood: {n} messages in {s:.1f} s = {n / s:,.0f} messages/s "
+                          f"from one Python process")
+        base = walls["unattacked"]
+        for label, wall in walls.items():
+            print(f"wall {label}: {wall:.1f} s ({wall / base:.2f}x the unattacked run)")
+
+
+if __name__ == "__main__":
+    main()
