@@ -145,7 +145,7 @@ def test_a_genuine_exit_right_after_the_last_plan_passes():
 
 def test_real_zenoh_limits_a_flood_per_sender():
     with open_router() as router, \
-            ZenohBus.open(client_config(router.endpoint), TIGHT) as sub, \
+            ZenohBus.open(client_config(router.endpoint), limits=TIGHT) as sub, \
             ZenohBus.open(client_config(router.endpoint)) as pub:
         got: list[str] = []
         limited = threading.Semaphore(0)
