@@ -48,7 +48,8 @@ def coordinator_config(args: argparse.Namespace, configuration):
                                                                configuration.params),
                              allow_remote=args.allow_remote,
                              security=node_security(args, COORDINATOR),
-                             plan_limits=PlanLimits.of(configuration.params))
+                             plan_limits=PlanLimits.of(configuration.params),
+                             limits=configuration.params.limits)
 
 
 def command(args: argparse.Namespace) -> int:
