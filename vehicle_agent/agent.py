@@ -380,7 +380,8 @@ class AgentCore:
                                 inherited=[(role, self.tracks[vid])
                                            for vid, role in self.inherited.items()])
         self._note_safe_state(prov.stale, state.t_s)
-        step = self.ctl.step(prov.bounds)
+        # a bound that is an assumption (safe_state) and cannot be kept: brake, the fallback
+        step = self.ctl.step(prov.bounds, brake_on_slack=bool(prov.assumed))
         r = step.result
         msg = PlanMessage(**common, pred_t=tuple(map(float, r.pred_t_s)),
                           pred_E=tuple(map(float, r.pred_energy_j)), solve_ms=r.solve_ms,

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from signalfree.common.messages import STATUS_SLACK
 from signalfree.common.params import Params
 from signalfree.common.plant import Plant, StepInfo, VehicleState
 from signalfree.vehicle_agent.mpc import LocalMpc, MpcResult, TimeBounds
@@ -86,9 +87,15 @@ class VehicleController:
     def done(self) -> bool:
         return self.state.k >= self.p.road.exit_step
 
-    def step(self, bounds: TimeBounds | None = None) -> ControlStep:
+    def step(self, bounds: TimeBounds | None = None, *, brake_on_slack: bool = False
+             ) -> ControlStep:
+        """Solve, apply the first input. ``brake_on_slack``: a plan that cannot keep its time
+        bounds (status ``slack``) is replaced by the braking plan (``LocalMpc.brake``), the
+        safe-state fallback, which keeps them wherever any plan could."""
         before = self.state
         result = self.mpc.solve(before, bounds)
+        if brake_on_slack and result.status == STATUS_SLACK:
+            result = self.mpc.brake(before)
         after, info = self.plant.step(before, result.first_input)
         planned = float(result.pred_t_s[1] - result.pred_t_s[0])
         step = ControlStep(before, result, after, info, planned, info.dt_s)

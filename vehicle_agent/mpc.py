@@ -175,6 +175,7 @@ class LocalMpc:
         self._vars = self.form.variables()
         self._floor_kj = 0.5 * self.mass * sv.linearisation_floor_mps**2 / KJ
         self._prev: MpcResult | None = None
+        self._reachable_exit = False  # this solve's exit band is the reachable one
         self._prev_k: int | None = None
 
     def reset(self) -> None:
@@ -234,6 +235,8 @@ class LocalMpc:
         if n_past:
             e_lo[N - n_past:] = self.e_exit_kj - EXIT_BAND_KJ
             e_hi[N - n_past:] = self.e_exit_kj + EXIT_BAND_KJ
+            if self._reachable_exit:  # v̄ out of reach: exit as fast as it can (a warning)
+                e_lo[N - n_past:] = max(self.e_min_kj, 0.5 * self._exit_speed_reach_kj(state))
         self._e_lo, self._e_hi = e_lo, e_hi
         self._lo_prev = np.concatenate([[0.0], e_lo[:-1]])
         self._hi_prev = np.concatenate([[0.0], e_hi[:-1]])
@@ -334,7 +337,8 @@ class LocalMpc:
         clarabel_ms, iters, solves = 0.0, 0, 0
         vals, status = None, "unsolved"
         ref = self._reference(state)
-        for _ in range(1 + st.max_relinearisations):
+        self._reachable_exit = False
+        for attempt in range(2 + st.max_relinearisations):
             try:
                 self.prepare(state, bounds, ref)
                 status, vals_i, it, ms = self._solve_once()
@@ -344,8 +348,15 @@ class LocalMpc:
             iters += it
             clarabel_ms += ms
             if vals_i is None:
+                if vals is None and not self._reachable_exit and self._exit_unreachable(state):
+                    # a CAV slowed down before the merging zone (a safe state) cannot reach v̄
+                    # at L+S: plan for the fastest exit it can still reach instead
+                    self._reachable_exit = True
+                    continue
                 break
             vals = vals_i
+            if attempt >= st.max_relinearisations + (1 if self._reachable_exit else 0):
+                break
             new_ref = np.concatenate([[state.energy_j / KJ],
                                       np.clip(vals["E"], self.e_min_kj, self.e_max_kj)])
             if float(np.max(vals["sig"])) <= st.slack_tol_s and not self._far_from(ref, new_ref):
@@ -363,6 +374,28 @@ class LocalMpc:
             result = self._result(state, vals, status, solve_ms, clarabel_ms, iters, solves)
         self._prev, self._prev_k = result, state.k
         return result
+
+    def brake(self, state: VehicleState) -> MpcResult:
+        """The safe-state fallback as a plan: brake at the tyre limit toward v_min, then hold
+        v_min (status ``fallback_brake``); it is the latest the CAV can be at every position
+        ahead, so it keeps every time lower bound it can keep (``safe_state``)."""
+        t0 = time.perf_counter()
+        self._prev = None
+        result = self._fallback(state, (time.perf_counter() - t0) * 1e3, 0.0, 0, 0)
+        self._prev, self._prev_k = result, state.k
+        return result
+
+    def _exit_speed_reach_kj(self, state: VehicleState) -> float:
+        """The largest kinetic energy [kJ] the CAV can reach at L+S from ``state`` at a_max."""
+        road = self.p.road
+        dist = max(road.exit_step - state.k, 0) * road.ds_m
+        return (state.energy_j + self.mass * road.a_max_mps2 * dist) / KJ
+
+    def _exit_unreachable(self, state: VehicleState) -> bool:
+        """Whether the exit rows are in the horizon and v̄ cannot be reached there."""
+        road = self.p.road
+        in_horizon = state.k + self.N >= road.exit_step
+        return in_horizon and self._exit_speed_reach_kj(state) < self.e_exit_kj + EXIT_BAND_KJ
 
     def _far_from(self, ref_kj: np.ndarray, plan_kj: np.ndarray) -> bool:
         """Whether a plan's speeds differ from the tangent's reference by more than

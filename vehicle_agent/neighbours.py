@@ -123,6 +123,11 @@ class PredecessorTrack:
         view._arrival = [-math.inf] * len(filled)
         return view
 
+    @property
+    def perfect(self) -> bool:
+        """Every plan so far reached this CAV at its own time (a perfect channel)."""
+        return self._perfect
+
     def mark_vanished(self) -> None:
         if self.vanished_at_s is None:
             self.vanished_at_s = self._times[-1] if self._times else float("-inf")
@@ -198,11 +203,18 @@ class PredecessorTrack:
         return t_out, v_out, (self.vid, kbar)
 
 
+def passed(track: PredecessorTrack, step: int) -> bool:
+    """Whether ``track`` (as known) shows its CAV at or past grid position ``step``."""
+    return track.exited or len(track.plans) - 1 >= step
+
+
 @dataclass(frozen=True)
 class BoundsWithProvenance:
     bounds: TimeBounds
     used: tuple[tuple[str, int], ...]  # [vid, k̄] of each predecessor plan used
     stale: tuple[str, ...] = ()  # predecessors whose braking envelope was assumed
+    # predecessors whose bound is an assumption, not a plan: stale, unseen, or vanished
+    assumed: tuple[str, ...] = ()
 
 
 def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrack | None,
@@ -224,21 +236,41 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
     rear_v = np.full(N, np.nan)
     used: list[tuple[str, int]] = []
     stale: list[str] = []
+    assumed: list[str] = []
 
     here_m = state.k * road.ds_m
     speed = state.speed_mps(params.body.mass_kg)
 
-    def times(track: PredecessorTrack, at: np.ndarray, obstacle_m: float | None):
+    def times(track: PredecessorTrack, at: np.ndarray, obstacle_m: float | None,
+              seen_step: int | None = None):
         """``obstacle_m``: where this CAV must stop short of if the plan is stale (None: the
-        predecessor's rest point on its envelope)."""
+        predecessor's rest point on its envelope); ``seen_step``: for a lateral or opposite
+        predecessor, the grid position it must be seen to have passed (``safe_state``, the
+        commitment rule) before this CAV may pass its last point to stop."""
         view = track.known_at(state.t_s)
         t, v, u = view.times_at(at, state.t_s, latest=latest)
+        rule = params.safety.stale_rule
+        if track.vanished_at_s is not None:
+            assumed.append(track.vid)
+            return t, v, u
+        if rule == "off" or (obstacle_m is not None and here_m >= obstacle_m):
+            return t, v, u
+        if seen_step is not None and not track.perfect and not passed(view, seen_step):
+            # information that may be late: the plan is no promise until the fact is seen
+            if rule == "envelope" or not can_still_stop(here_m, speed, obstacle_m, params):
+                if view.plans:
+                    t, v = apply_envelope(view, at, t, v, params)
+                else:  # named but never seen (first plans lost or late, entry held)
+                    t = np.full(at.shape, state.t_s + UNSEEN_S)
+                stale.append(track.vid)
+                assumed.append(track.vid)
+            return t, v, u
         if view.plans and is_stale(view, state.t_s, params):
             where = stop_point_m(view, params) if obstacle_m is None else obstacle_m
-            if params.safety.stale_rule == "envelope" or not can_still_stop(
-                    here_m, speed, where, params):
+            if rule == "envelope" or not can_still_stop(here_m, speed, where, params):
                 t, v = apply_envelope(view, at, t, v, params)
                 stale.append(track.vid)
+                assumed.append(track.vid)
         return t, v, u
 
     if leader is not None:
@@ -250,13 +282,14 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
             used.append(u)
     lat_exit = opp_entry = opp_exit = None
     if lateral is not None:
-        t, _, u = times(lateral, np.array([road.exit_step]), road.control_zone_m)
+        t, _, u = times(lateral, np.array([road.exit_step]), road.control_zone_m,
+                        road.exit_step)
         lat_exit = float(t[0]) if np.isfinite(t[0]) else None
         if u:
             used.append(u)
     if opposite is not None:
         t, _, u = times(opposite, np.array([road.entry_step, road.exit_step]),
-                        road.control_zone_m)
+                        road.control_zone_m, road.entry_step)
         opp_entry = float(t[0]) if np.isfinite(t[0]) else None
         opp_exit = float(t[1]) if np.isfinite(t[1]) else None
         if u:
@@ -272,18 +305,24 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
             rear_t = np.where(in_road, np.fmax(rear_t, t), np.nan)
             rear_v = np.where(in_road, np.fmin(rear_v, v), np.nan)
         elif role == "lateral":
-            t, _, u = times(track, np.array([road.exit_step]), road.control_zone_m)
+            t, _, u = times(track, np.array([road.exit_step]), road.control_zone_m,
+                            road.exit_step)
             lat_exit = later(lat_exit, t[0])
         else:
             t, _, u = times(track, np.array([road.entry_step, road.exit_step]),
-                            road.control_zone_m)
+                            road.control_zone_m, road.entry_step)
             opp_entry = later(opp_entry, t[0])
             opp_exit = later(opp_exit, t[1])
         if u:
             used.append(u)
     return BoundsWithProvenance(
-        TimeBounds(rear_t, rear_v, lat_exit, opp_entry, opp_exit), tuple(used), tuple(stale))
+        TimeBounds(rear_t, rear_v, lat_exit, opp_entry, opp_exit), tuple(used), tuple(stale),
+        tuple(dict.fromkeys(assumed)))
 
+
+# [s] how far ahead a lateral or opposite predecessor never seen is assumed to leave the
+# merging zone: out of any plan's reach, so the CAV stops before the zone until it is seen
+UNSEEN_S = 1.0e4
 
 _ENTRY_EPS_S = 1e-9  # [s] float slack of the Assumption 3 re-check (as scenario's _TIME_EPS_S)
 
