@@ -306,9 +306,12 @@ class SafetySettings:
     # "stop_ready": the envelope binds once the CAV could not otherwise still stop in time;
     # "envelope": it binds at once; "off": trust every plan (the paper's Assumption 1)
     stale_rule: str = "stop_ready"
+    # [s, sim] [chosen] a CAV stopped in the safe state re-plans this often while it stands
+    # (one V2X message period): it leaves as soon as the information it waits for is there
+    hold_step_s: float = 0.1
 
     def __post_init__(self) -> None:
-        _positive("safety", max_overdue_s=self.max_overdue_s)
+        _positive("safety", max_overdue_s=self.max_overdue_s, hold_step_s=self.hold_step_s)
         if self.stale_rule not in ("stop_ready", "envelope", "off"):
             raise ConfigError(f"safety.stale_rule must be 'stop_ready', 'envelope' or 'off', got "
                               f"{self.stale_rule!r}")

@@ -124,6 +124,16 @@ class Plant:
             clipped = True
         return prim, ss, brake, clipped
 
+    def hold(self, state: VehicleState, dt_s: float) -> VehicleState:
+        """Stand at the grid position of ``state`` for ``dt_s`` [s] (a safe-state stop, at
+        the v_min the model counts as rest): time passes, the engine idles."""
+        fuel = state.fuel_g
+        if self.vtype == "shev":
+            fuel += self.p.shev.idle_fuel_g_per_s * dt_s
+        elif self.vtype == "cv":
+            fuel += self.p.cv.idle_fuel_g_per_s * dt_s
+        return replace(state, t_s=state.t_s + dt_s, fuel_g=fuel)
+
     def step(self, state: VehicleState, inp: StepInput) -> tuple[VehicleState, StepInfo]:
         """Apply ``inp`` over one step Δs from ``state``; return the state at (k+1)·Δs."""
         p = self.p

@@ -42,6 +42,7 @@ class InProcessResult:
     ordering: dict = field(default_factory=dict)  # Coordinator.ordering_stats()
     killed: dict = field(default_factory=dict)  # vid -> k of its last plan
     safe_state_steps: dict = field(default_factory=dict)  # vid -> steps on a stale bound
+    held_s: dict = field(default_factory=dict)  # vid -> [s] stood at rest in the safe state
     channel_counts: dict = field(default_factory=dict)  # vid -> {"delivered", "lost"}
 
 
@@ -104,6 +105,8 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
                 while agent.ready():
                     plan = agent.advance()
                     moved = True
+                    if plan is None:  # standing in the safe state; its clock moved on
+                        continue
                     if progress is not None:
                         progress()
                     if kills.get(agent.spec.vid) == plan.k and not agent.done:
@@ -118,6 +121,7 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
             agent.stop()
             result.agent_dropped[agent.spec.vid] = dict(agent.stats.dropped)
             result.safe_state_steps[agent.spec.vid] = agent.safe_state_steps
+            result.held_s[agent.spec.vid] = agent.ctl.held_s
             result.channel_counts[agent.spec.vid] = dict(getattr(agent.bus, "counts", {}))
         result.coordinator = coordinator.counters.to_dict()
         result.denied = dict(bus.denied)

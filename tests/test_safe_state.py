@@ -10,7 +10,7 @@ from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
 from signalfree.common.plant import VehicleState
 from signalfree.vehicle_agent.neighbours import PredecessorTrack, build_bounds
-from signalfree.vehicle_agent.safe_state import braking_envelope, can_still_stop
+from signalfree.vehicle_agent.safe_state import STANDING_S, braking_envelope, can_still_stop
 
 P = Params()
 ROAD = P.road
@@ -71,7 +71,13 @@ def test_a_stale_leader_gives_its_braking_envelope_beyond_its_last_known_positio
     n = me.k + 1 + np.arange(ROAD.horizon_steps)
     t_env, v_env = braking_envelope(10 * DT, V, (n - 10) * ROAD.ds_m, ROAD)
     ahead = n > 10
-    np.testing.assert_allclose(b.bounds.rear_t_s[ahead], t_env[ahead])
+    # up to its rest point the envelope brakes at a_min; past it the leader may stand (a CAV
+    # in the safe state holds at rest): never before it is seen again
+    rest = ahead & ((n - 10) * ROAD.ds_m <= (V**2 - ROAD.v_min_mps**2) / (2 * abs(ROAD.a_min_mps2)))
+    standing = ahead & ~rest
+    assert rest.any() and standing.any()
+    np.testing.assert_allclose(b.bounds.rear_t_s[rest], t_env[rest])
+    np.testing.assert_allclose(b.bounds.rear_t_s[standing], 10 * DT + STANDING_S)
     np.testing.assert_allclose(b.bounds.rear_v_mps[ahead], v_env[ahead])
     np.testing.assert_allclose(b.bounds.rear_t_s[~ahead], (n * DT)[~ahead])  # its past stays
 
@@ -102,9 +108,8 @@ def test_a_stale_lateral_predecessor_keeps_the_merging_zone_until_its_exit_is_se
     me = state(70, 40 * DT + 0.8)  # 10 m before the merging zone: it must stop before it
     b = build_bounds(me, P, leader=None, lateral=lateral, opposite=None)
     assert b.stale == ("v05",)
-    t_exit, _ = braking_envelope(40 * DT, V, np.array([(ROAD.exit_step - 40) * ROAD.ds_m]), ROAD)
-    assert b.bounds.lateral_exit_t_s == pytest.approx(t_exit[0])
-    assert b.bounds.lateral_exit_t_s > 100.0  # ~L/v_min away: stop before the zone
+    # its exit is past the rest point of its envelope: it may stand, so stop before the zone
+    assert b.bounds.lateral_exit_t_s == pytest.approx(40 * DT + STANDING_S)
 
 
 def test_a_delayed_plan_is_unknown_before_it_arrives():

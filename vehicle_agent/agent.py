@@ -109,6 +109,8 @@ class AgentCore:
         self.published: list[bytes] = []  # its own plans as published, for a rejoin
         self.rejoins = 0  # rejoins sent (a restarted coordinator)
         self.rejoin_acks = 0  # its assignment re-sent: a restarted coordinator has its rejoin
+        self.hold_steps = 0  # re-plans stood at rest in the safe state (each hold_step_s)
+        self._hold_key: tuple | None = None  # what it knew at its last hold
 
     # -- bus --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -356,8 +358,11 @@ class AgentCore:
     def _track(self, vid: str | None) -> PredecessorTrack | None:
         return self.tracks.get(vid) if vid else None
 
-    def advance(self) -> PlanMessage:
-        """Run step k: solve, publish the plan of k, apply; or publish the exit at L+S."""
+    def advance(self) -> PlanMessage | None:
+        """Run step k: solve, publish the plan of k, apply; or publish the exit at L+S.
+
+        None: the CAV stands in the safe state (``VehicleController.step``); its sim time
+        moved on by ``safety.hold_step_s`` and nothing was published: call again when ready."""
         a = self.assign
         state = self.ctl.state
         mass = self.p.body.mass_kg
@@ -380,8 +385,27 @@ class AgentCore:
                                 inherited=[(role, self.tracks[vid])
                                            for vid, role in self.inherited.items()])
         self._note_safe_state(prov.stale, state.t_s)
-        # a bound that is an assumption (safe_state) and cannot be kept: brake, the fallback
-        step = self.ctl.step(prov.bounds, brake_on_slack=bool(prov.assumed))
+        hold_s = self.p.safety.hold_step_s
+        # standing, and nothing it knows has changed since the last re-plan, which lacked more
+        # delay than one more hold gives: stand on without solving again (the bounds are
+        # relative to its clock, so each hold takes hold_s off what is lacking)
+        key = self._information_key(prov, state.t_s)
+        if self._hold_key == key and self.ctl.at_rest \
+                and self.ctl.hold_slack_s > hold_s + self.p.solver.slack_tol_s:
+            self.ctl.hold(hold_s)
+            self.ctl.hold_slack_s -= hold_s
+            self.hold_steps += 1
+            return None
+        # a bound that is an assumption (safe_state), or comes from information that may be
+        # late, and cannot be kept: brake, the fallback, or, once stopped, stand until the
+        # information it waits for is there
+        step = self.ctl.step(prov.bounds, brake_on_slack=bool(prov.assumed) or prov.late,
+                             hold_s=self.p.safety.hold_step_s)
+        if step is None:
+            self.hold_steps += 1
+            self._hold_key = key
+            return None
+        self._hold_key = None
         r = step.result
         msg = PlanMessage(**common, pred_t=tuple(map(float, r.pred_t_s)),
                           pred_E=tuple(map(float, r.pred_energy_j)), solve_ms=r.solve_ms,
@@ -396,6 +420,12 @@ class AgentCore:
             self.published.append(payload)
         self.bus.publish(self.keys.plan(self.spec.vid), payload)
 
+
+    def _information_key(self, prov, t_s: float) -> tuple:
+        """What this CAV knows of its predecessors at ``t_s``, as far as its bounds go."""
+        return (prov.used, prov.stale, prov.assumed,
+                tuple((vid, len(track.known_at(t_s).plans), track.vanished_at_s)
+                      for vid, track in sorted(self.tracks.items())))
 
     def _note_safe_state(self, stale: tuple[str, ...], t_s: float) -> None:
         """Log and publish the changes of the safe state (``safe_state``): entered, recovered."""
@@ -469,6 +499,8 @@ def main(config: AgentConfig) -> int:
                 if realtime:
                     time.sleep(max(0.0, wall_of(core.ctl.state.t_s) - time.time()))
                 plan = core.advance()
+                if plan is None:  # standing in the safe state: its sim time moved on
+                    continue
                 if plan.k == config.crash_at_k:
                     _crash(spec.vid, plan.k)
                 if crash_at_s is not None and plan.t >= crash_at_s:

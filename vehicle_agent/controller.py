@@ -75,6 +75,8 @@ class VehicleController:
         self.initial = self.state
         self.v0_mps = v0_mps
         self.steps: list[ControlStep] = []
+        self.held_s = 0.0  # [s] stood at rest in the safe state (``step``'s holds)
+        self.hold_slack_s = 0.0  # [s] the delay the last hold's plan still lacked
 
     def hold_entry(self, t_entry_s: float) -> None:
         """Move the entry (before the first step) to a later time: an entry hold."""
@@ -87,14 +89,30 @@ class VehicleController:
     def done(self) -> bool:
         return self.state.k >= self.p.road.exit_step
 
-    def step(self, bounds: TimeBounds | None = None, *, brake_on_slack: bool = False
-             ) -> ControlStep:
+    def hold(self, dt_s: float) -> None:
+        """Stand at rest at the current grid position for ``dt_s`` [s] (the safe state)."""
+        self.state = self.plant.hold(self.state, dt_s)
+        self.held_s += dt_s
+
+    @property
+    def at_rest(self) -> bool:
+        """Whether the CAV stands (v_min, the model's rest) at its grid position."""
+        v = self.state.speed_mps(self.p.body.mass_kg)
+        return v <= self.p.road.v_min_mps * (1.0 + 1e-6)
+
+    def step(self, bounds: TimeBounds | None = None, *, brake_on_slack: bool = False,
+             hold_s: float = 0.0) -> ControlStep | None:
         """Solve, apply the first input. ``brake_on_slack``: a plan that cannot keep its time
         bounds (status ``slack``) is replaced by the braking plan (``LocalMpc.brake``), the
-        safe-state fallback, which keeps them wherever any plan could."""
+        safe-state fallback, which keeps them wherever any plan could; and a CAV already at
+        rest holds at its position for ``hold_s`` [s] instead (returns None: no step)."""
         before = self.state
         result = self.mpc.solve(before, bounds)
         if brake_on_slack and result.status == STATUS_SLACK:
+            if hold_s > 0.0 and self.at_rest:
+                self.hold(hold_s)
+                self.hold_slack_s = result.slack_s
+                return None
             result = self.mpc.brake(before)
         after, info = self.plant.step(before, result.first_input)
         planned = float(result.pred_t_s[1] - result.pred_t_s[0])

@@ -380,8 +380,24 @@ class LocalMpc:
         v_min (status ``fallback_brake``); it is the latest the CAV can be at every position
         ahead, so it keeps every time lower bound it can keep (``safe_state``)."""
         t0 = time.perf_counter()
-        self._prev = None
-        result = self._fallback(state, (time.perf_counter() - t0) * 1e3, 0.0, 0, 0)
+        road = self.p.road
+        a_e, b_e = energy_step_coefficients(self.p)
+        fr = self.p.body.rolling_force_n
+        brake = self.mass * road.a_min_mps2
+        e_min = self.e_min_kj * KJ
+        e = np.empty(self.N + 1)
+        e[0] = state.energy_j
+        inputs = np.zeros((self.N, 3))
+        for j in range(self.N):
+            # brake at the tyre limit; the step that would pass v_min brakes just enough to
+            # reach it at its grid point (rest is reached at a position, not part-way)
+            force = max(brake, (e_min - a_e * e[j]) / b_e + fr) if e[j] > e_min else 0.0
+            inputs[j, 2] = min(force, 0.0)
+            e[j + 1] = max(a_e * e[j] + b_e * (inputs[j, 2] - fr), e_min)
+        first = StepInput(0.0, 0.0, float(inputs[0, 2]))
+        nan = np.full(self.N, np.nan)
+        result = MpcResult(STATUS_FALLBACK_BRAKE, first, self._pred_times(state, e), e, nan,
+                           (time.perf_counter() - t0) * 1e3, 0.0, 0, 0, 0.0, 0.0, inputs)
         self._prev, self._prev_k = result, state.k
         return result
 

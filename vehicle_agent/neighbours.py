@@ -47,6 +47,7 @@ from signalfree.common.plant import VehicleState
 from signalfree.common.scenario import DEFAULT_ENTRY_MARGIN_S, entry_gap_s
 from signalfree.vehicle_agent.mpc import TimeBounds
 from signalfree.vehicle_agent.safe_state import (
+    STANDING_S,
     apply_envelope,
     can_still_stop,
     is_stale,
@@ -215,6 +216,7 @@ class BoundsWithProvenance:
     stale: tuple[str, ...] = ()  # predecessors whose braking envelope was assumed
     # predecessors whose bound is an assumption, not a plan: stale, unseen, or vanished
     assumed: tuple[str, ...] = ()
+    late: bool = False  # some predecessor's information may be late (not a perfect channel)
 
 
 def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrack | None,
@@ -237,6 +239,7 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
     used: list[tuple[str, int]] = []
     stale: list[str] = []
     assumed: list[str] = []
+    late = [False]
 
     here_m = state.k * road.ds_m
     speed = state.speed_mps(params.body.mass_kg)
@@ -249,6 +252,7 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
         commitment rule) before this CAV may pass its last point to stop."""
         view = track.known_at(state.t_s)
         t, v, u = view.times_at(at, state.t_s, latest=latest)
+        late[0] = late[0] or not track.perfect
         rule = params.safety.stale_rule
         if track.vanished_at_s is not None:
             assumed.append(track.vid)
@@ -261,7 +265,7 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
                 if view.plans:
                     t, v = apply_envelope(view, at, t, v, params)
                 else:  # named but never seen (first plans lost or late, entry held)
-                    t = np.full(at.shape, state.t_s + UNSEEN_S)
+                    t = np.full(at.shape, state.t_s + STANDING_S)
                 stale.append(track.vid)
                 assumed.append(track.vid)
             return t, v, u
@@ -317,12 +321,8 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
             used.append(u)
     return BoundsWithProvenance(
         TimeBounds(rear_t, rear_v, lat_exit, opp_entry, opp_exit), tuple(used), tuple(stale),
-        tuple(dict.fromkeys(assumed)))
+        tuple(dict.fromkeys(assumed)), late[0])
 
-
-# [s] how far ahead a lateral or opposite predecessor never seen is assumed to leave the
-# merging zone: out of any plan's reach, so the CAV stops before the zone until it is seen
-UNSEEN_S = 1.0e4
 
 _ENTRY_EPS_S = 1e-9  # [s] float slack of the Assumption 3 re-check (as scenario's _TIME_EPS_S)
 

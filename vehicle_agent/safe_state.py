@@ -48,6 +48,11 @@ from signalfree.common.messages import STATUS_EXIT
 from signalfree.common.params import Params, RoadParams
 
 
+# [s] how far beyond any plan's reach a predecessor is assumed to stand (past the rest point
+# of its braking envelope, or never seen): the CAV stops before it until it is seen again
+STANDING_S = 1.0e4
+
+
 def braking_envelope(t0_s: float, v0_mps: float, distance_m: np.ndarray, road: RoadParams
                      ) -> tuple[np.ndarray, np.ndarray]:
     """(time [s], speed [m/s]) at ``distance_m`` ahead of a car at (t0, v0) that brakes at
@@ -121,7 +126,12 @@ def apply_envelope(track, positions: np.ndarray, t: np.ndarray, v: np.ndarray,
     ahead = n > kbar
     if not ahead.any():
         return t, v
-    t_env, v_env = braking_envelope(plan.t, plan.v, (n[ahead] - kbar) * road.ds_m, road)
+    dist_m = (n[ahead] - kbar) * road.ds_m
+    t_env, v_env = braking_envelope(plan.t, plan.v, dist_m, road)
+    # past its rest point it may stand (a CAV in the safe state holds at rest): never before
+    # it is seen again
+    rest_m = stop_point_m(track, params) - kbar * road.ds_m
+    t_env = np.where(dist_m > rest_m + 1e-9, plan.t + STANDING_S, t_env)
     t = np.array(t, dtype=float)
     v = np.array(v, dtype=float)
     known = np.isfinite(t[ahead])
