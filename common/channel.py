@@ -31,9 +31,15 @@ Two modes:
 
 Every draw is seeded from (``seed``, the receiver, the stream): a stream is one sender's
 messages on one key (:func:`message_stream`), whose order the bus preserves, so a seed gives
-the same fates whatever the interleaving of senders. A CAV's exit plan and the events relayed
-to it (a predecessor vanished) are never lost: they are what releases a follower, and a real
-sender repeats them until acknowledged; they are delayed like any other message.
+the same fates whatever the interleaving of senders.
+
+Reliable messages (:func:`is_reliable`): a CAV's exit plan, the events relayed to it (a
+predecessor vanished) and its assignments. They are what releases a follower or starts a CAV,
+so their sender repeats them every ``retry_ms`` until they are acknowledged (the coordinator
+re-sends an assignment when a CAV announces itself again; ``docs/run.md``, "Faults"). The
+channel models exactly that: each copy is lost or not on the stream's loss chain, and the
+message arrives ``retry_ms`` later for every copy lost (at most ``MAX_COPIES`` copies; at
+``loss = 1`` the last gets through), plus its delay. So loss costs them time, never content.
 
 ``PRESETS`` holds named channels; ``"realistic"`` follows the V2X requirements of 3GPP
 TS 22.185 (V2X basic safety messages: 100 ms maximum latency, 90 % reliability): 10 % loss in
@@ -76,9 +82,10 @@ class ChannelParams:
     delay_ms: float = 0.0  # [ms] mean delay
     jitter_ms: float = 0.0  # [ms] half-width of the uniform jitter around delay_ms
     seed: int = 0
+    retry_ms: float = 100.0  # [ms] a reliable message's sender repeats it this often until acked
 
     def __post_init__(self) -> None:
-        for name in ("loss", "burst_len_msgs", "delay_ms", "jitter_ms"):
+        for name in ("loss", "burst_len_msgs", "delay_ms", "jitter_ms", "retry_ms"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value):
@@ -94,6 +101,8 @@ class ChannelParams:
             raise ConfigError(f"network.delay_ms must be >= 0, got {self.delay_ms}")
         if self.jitter_ms < 0:
             raise ConfigError(f"network.jitter_ms must be >= 0, got {self.jitter_ms}")
+        if self.retry_ms <= 0:
+            raise ConfigError(f"network.retry_ms must be > 0, got {self.retry_ms}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"network.seed must be an integer >= 0, got {self.seed!r}")
         b = self.burst_len_msgs
@@ -174,16 +183,27 @@ def message_stream(key: str, payload: bytes) -> str:
     return key if vid is None else f"{key}|{vid}"
 
 
-def _never_lost(payload: bytes) -> bool:
-    """An exit plan or an event (a vanished predecessor): sent until acknowledged."""
-    from signalfree.common.messages import STATUS_EXIT, EventMessage, PlanMessage, decode_message
+MAX_COPIES = 100  # copies of a reliable message the channel draws before the last gets through
+
+
+def is_reliable(payload: bytes) -> bool:
+    """An exit plan, an event (a vanished predecessor) or an assignment: repeated until
+    acknowledged (the module docstring)."""
+    from signalfree.common.messages import (
+        STATUS_EXIT,
+        AssignMessage,
+        EventMessage,
+        PlanMessage,
+        ReassignMessage,
+        decode_message,
+    )
 
     try:
         msg = decode_message(payload)
     except MessageError:
         return False
-    return isinstance(msg, EventMessage) or (isinstance(msg, PlanMessage)
-                                             and msg.status == STATUS_EXIT)
+    return isinstance(msg, (EventMessage, AssignMessage, ReassignMessage)) or (
+        isinstance(msg, PlanMessage) and msg.status == STATUS_EXIT)
 
 
 def _seed_of(*parts: object) -> int:
@@ -247,10 +267,17 @@ class ChannelBus:
             chain, delay_rng = entry
             lost = chain.lost()
             jitter = (2.0 * delay_rng.random() - 1.0) * p.jitter_ms if p.jitter_ms else 0.0
-            if lost and _never_lost(payload):
+            retries = 0
+            if lost and is_reliable(payload):  # repeated every retry_ms until a copy arrives
                 lost = False
+                retries = 1
+                while retries < MAX_COPIES - 1 and chain.lost():
+                    retries += 1
+                self.counts["retried"] = self.counts.get("retried", 0) + retries
             self.counts["lost" if lost else "delivered"] += 1
-        return None if lost else max(0.0, p.delay_ms + jitter) / 1000.0
+        if lost:
+            return None
+        return (max(0.0, p.delay_ms + jitter) + retries * p.retry_ms) / 1000.0
 
     # -- Bus ---------------------------------------------------------------------------
     def publish(self, key: str, payload: bytes) -> None:

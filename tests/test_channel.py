@@ -4,6 +4,7 @@ import pytest
 
 from signalfree.common.bus import InMemoryBus
 from signalfree.common.channel import (
+    MAX_COPIES,
     PRESETS,
     ChannelBus,
     ChannelParams,
@@ -11,7 +12,7 @@ from signalfree.common.channel import (
     subscribe_timed,
 )
 from signalfree.common.errors import ConfigError, UnknownKeyError
-from signalfree.common.messages import EventMessage, PlanMessage
+from signalfree.common.messages import AssignMessage, EventMessage, PlanMessage
 import random
 
 
@@ -117,14 +118,32 @@ class _Call:
         pass
 
 
-def test_events_are_never_lost():
+def test_reliable_messages_are_repeated_until_a_copy_gets_through():
     got = []
     with InMemoryBus() as bus:
-        ch = ChannelBus(bus, ChannelParams(loss=1.0), receiver="v02", mode="sim")
+        ch = ChannelBus(bus, ChannelParams(loss=1.0, retry_ms=50.0), receiver="v02",
+                        mode="sim")
         subscribe_timed(ch, "r", lambda k, p, d: got.append(d))
         bus.publish("r", EventMessage("vanished", "v01", 3.0, "coordinator").encode())
         bus.publish("r", plan("v01", 0, 0.0).encode())
-    assert got == [0.0, None]
+    # a link that loses everything: the event's last copy gets through, the plan is lost
+    assert got == [pytest.approx((MAX_COPIES - 1) * 0.05), None]
+
+
+def test_a_lost_copy_of_an_assignment_costs_one_retry_interval():
+    net = ChannelParams(loss=0.5, loss_model="independent", delay_ms=40.0, retry_ms=100.0,
+                        seed=2)
+    got = []
+    with InMemoryBus() as bus:
+        ch = ChannelBus(bus, net, receiver="v01", mode="sim")
+        subscribe_timed(ch, "a", lambda k, p, d: got.append(d))
+        for _ in range(200):
+            bus.publish("a", AssignMessage("v01", 1, "N", 0.0, None, None, None).encode())
+    assert None not in got  # never lost
+    retries = [round((d - 0.04) / 0.1) for d in got]
+    assert all(abs(d - 0.04 - 0.1 * r) < 1e-9 for d, r in zip(got, retries))
+    assert 60 < sum(r > 0 for r in retries) < 140  # about half needed a repeat
+    assert ch.counts["retried"] == sum(retries) and ch.counts["lost"] == 0
 
 
 @pytest.mark.parametrize("table, needle", [

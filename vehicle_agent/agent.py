@@ -109,6 +109,9 @@ class AgentCore:
         self.published: list[bytes] = []  # its own plans as published, for a rejoin
         self.rejoins = 0  # rejoins sent (a restarted coordinator)
         self.rejoin_acks = 0  # its assignment re-sent: a restarted coordinator has its rejoin
+        # [s sim] when the assignment reached it (a lossy, late channel): it cannot enter the
+        # control zone before it knows whose plans bound it
+        self.assign_known_s = -math.inf
         self.hold_steps = 0  # re-plans stood at rest in the safe state (each hold_step_s)
         self._hold_key: tuple | None = None  # what it knew at its last hold
 
@@ -122,8 +125,8 @@ class AgentCore:
         """Subscribe to its assign and relay keys, then declare its liveliness token (its
         readiness: whoever sees the token knows the subscriptions are in place)."""
         vid = self.spec.vid
-        self._handles.append(self.bus.subscribe(self.keys.assign(vid), self._on_assign,
-                                                self._on_oversized))
+        self._handles.append(subscribe_timed(self.bus, self.keys.assign(vid), self._on_assign,
+                                             self._on_oversized))
         self._handles.append(subscribe_timed(self.bus, self.keys.relay(vid), self._on_relay,
                                              self._on_oversized))
         self._token = self.bus.liveliness_token(self.keys.alive(self.spec.vid))
@@ -207,7 +210,8 @@ class AgentCore:
     def _on_oversized(self, key: str, size: int) -> None:
         self._drop(DropReason.OVERSIZED, f"{size} bytes on {self.keys.strip(key)}")
 
-    def _on_assign(self, key: str, payload: bytes) -> None:
+    def _on_assign(self, key: str, payload: bytes, delay_s: float | None = 0.0) -> None:
+        """An assignment; ``delay_s`` its fate on the channel (reliable: never None there)."""
         try:
             msg = decode_message(payload)
         except MessageError as exc:
@@ -231,6 +235,8 @@ class AgentCore:
                 self.rejoin_acks += 1  # the answer to a complete rejoin
             if self.assign is None:
                 self.assign = msg
+                if not self.realtime and delay_s:  # sim time: it is known from t + delay on
+                    self.assign_known_s = msg.t + delay_s
                 for m in [msg, *self.changes]:
                     for vid in (m.leader, m.lateral, m.opposite):
                         if vid is not None and vid not in self.tracks:
@@ -321,6 +327,7 @@ class AgentCore:
             self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
                 EventName.ENTRY_UNCHECKED, self.spec.vid, t_entry, self.spec.vid,
                 {"leader": a.leader}).encode())
+        t_entry = max(t_entry, self.assign_known_s)
         self.entered = True
         self.hold_s_applied = t_entry - self.spec.admit_s
         if self.hold_s_applied > 0:
@@ -575,15 +582,16 @@ class _CoordinatorWatch:
 def channel_for(bus: Bus, keys: RunKeys, vid: str, network: dict | ChannelParams | None, *,
                 realtime: float | None = None) -> Bus:
     """The bus CAV ``vid`` receives through: ``bus`` itself on a perfect channel, else a
-    :class:`~signalfree.common.channel.ChannelBus` on its relayed plans (sim time when
+    :class:`~signalfree.common.channel.ChannelBus` on its assignments and relayed plans and
+    events (sim time when
     ``realtime`` is None, else wall time at that speed-up). Close it (a no-op on ``bus``)."""
     params = (network if isinstance(network, ChannelParams)
               else ChannelParams.from_dict(network or {}))
     if params.perfect:
         return _Unclosed(bus)
-    relay = keys.relay(vid)
+    inputs = {keys.relay(vid), keys.assign(vid)}  # everything a CAV receives
     return ChannelBus(bus, params, receiver=vid, mode="sim" if realtime is None else "wall",
-                      applies=lambda key: key == relay, speedup=realtime or 1.0)
+                      applies=lambda key: key in inputs, speedup=realtime or 1.0)
 
 
 class _Unclosed:
