@@ -299,7 +299,9 @@ class SafetySettings:
     A predecessor plan is *stale* at the follower's sim time t when the predecessor's next plan
     (due when it reaches its next grid position, at the plan's own predicted time) is overdue
     by more than ``max_overdue_s``; bounds from a stale plan assume the worst the predecessor
-    could have done since: brake at a_min from its last known state, then crawl at v_min.
+    could have done since: brake at a_min from its last known state to rest, and stand there.
+    A CAV that cannot keep such a bound brakes, and at rest holds, re-planning every
+    ``hold_step_s``.
     """
 
     max_overdue_s: float = 0.5  # [s, sim] [chosen] age beyond a plan's due update

@@ -77,3 +77,41 @@ def test_the_order_audit_uses_the_coordinators_assignments(fault_free):
     a = assess(plans, P, scenario=SC, assigned_orders=swapped)
     assert {f.vid for f in a.verdict.violations if f.kind == "order_mismatch"} == \
         {first, second}
+
+
+SMALL = generate(6, 700, 3, "mixed", P.road, P.body)
+
+
+def test_30_percent_bursty_loss_with_300_ms_delay_is_safe_and_every_cav_completes():
+    net = ChannelParams(loss=0.3, burst_len_msgs=3.0, delay_ms=300.0, jitter_ms=60.0, seed=1)
+    result = run_inprocess(SMALL, P, network=net)
+    a = assess(result.plans, P, scenario=SMALL)
+    assert a.verdict.violations == []
+    assert a.incomplete == () and len(a.travel) == len(SMALL.vehicles)
+    assert sum(c["lost"] for c in result.channel_counts.values()) > 0  # the channel did act
+    assert sum(result.safe_state_steps.values()) > 0  # and the safe state was needed
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("loss", [0.5, 0.7])
+def test_beyond_30_percent_cavs_stop_rather_than_collide(loss):
+    net = ChannelParams(loss=loss, burst_len_msgs=3.0, delay_ms=300.0, jitter_ms=60.0, seed=2)
+    result = run_inprocess(SC, P, network=net)
+    a = assess(result.plans, P, scenario=SC)
+    assert a.verdict.violations == []
+    assert sum(result.held_s.values()) > 0  # some stood still to wait for what they missed
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_seeded_campaign_of_random_kills_leaves_the_survivors_safe(seed):
+    import random
+
+    rng = random.Random(seed)
+    vids = [v.vid for v in SMALL.vehicles]
+    kills = {v: rng.randint(0, P.road.exit_step - 1)
+             for v in rng.sample(vids, rng.randint(1, 3))}
+    result = run_inprocess(SMALL, P, kills=kills)
+    a = assess(result.plans, P, scenario=SMALL)
+    assert a.verdict.violations == []
+    assert set(a.incomplete) == set(result.killed) == set(kills)
+    assert set(a.travel) == set(vids) - set(kills)  # every survivor completes

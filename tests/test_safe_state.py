@@ -136,3 +136,54 @@ def test_safety_settings_are_checked():
         P.replace(safety={"stale_rule": "hope"})
     with pytest.raises(ConfigError, match="max_overdue_s"):
         P.replace(safety={"max_overdue_s": 0.0})
+
+
+def lateral_track(ks, arrival):
+    tr = PredecessorTrack("v05", P)
+    for k in ks:
+        assert tr.add(plan("v05", k), arrival(k))
+    return tr
+
+
+def test_a_lateral_predecessor_never_seen_keeps_the_merging_zone():
+    # named by the assignment, its first plans still on their way (or its entry held)
+    unseen = lateral_track(range(3), arrival=lambda k: 50.0 + k)
+    t = 10.0
+    far = build_bounds(state(10, t), P, leader=None, lateral=unseen, opposite=None)
+    assert far.stale == () and far.bounds.lateral_exit_t_s is None  # it can still stop
+    near = build_bounds(state(70, t), P, leader=None, lateral=unseen, opposite=None)
+    assert near.stale == ("v05",) and near.assumed == ("v05",)
+    assert near.bounds.lateral_exit_t_s == pytest.approx(t + STANDING_S)
+
+
+def test_on_late_information_a_plan_is_no_promise_until_the_fact_is_seen():
+    # every plan 0.3 s late (fresh: nothing overdue by 0.5 s), its exit not yet seen
+    late = lateral_track(range(60), arrival=lambda k: k * DT + 0.3)
+    me = state(70, 40 * DT + 0.3)
+    b = build_bounds(me, P, leader=None, lateral=late, opposite=None)
+    assert b.late and b.stale == ("v05",)  # at its last point to stop: the envelope binds
+    assert b.bounds.lateral_exit_t_s > 100.0
+    far = build_bounds(state(40, 40 * DT + 0.3), P, leader=None, lateral=late, opposite=None)
+    assert far.stale == () and far.bounds.lateral_exit_t_s == pytest.approx(ROAD.exit_step * DT)
+    # on a perfect channel the same plan is a promise (the paper's Assumption 1)
+    perfect = lateral_track(range(60), arrival=lambda k: None)
+    b = build_bounds(me, P, leader=None, lateral=perfect, opposite=None)
+    assert not b.late and b.stale == ()
+    assert b.bounds.lateral_exit_t_s == pytest.approx(ROAD.exit_step * DT)
+
+
+def test_once_its_exit_is_seen_the_lateral_predecessor_binds_by_its_record():
+    seen = lateral_track(range(ROAD.exit_step + 1), arrival=lambda k: k * DT + 0.3)
+    me = state(70, ROAD.exit_step * DT + 0.3)
+    b = build_bounds(me, P, leader=None, lateral=seen, opposite=None)
+    assert b.stale == () and b.bounds.lateral_exit_t_s == pytest.approx(ROAD.exit_step * DT)
+
+
+def test_an_opposite_predecessor_must_be_seen_to_enter():
+    late = lateral_track(range(60), arrival=lambda k: k * DT + 0.3)
+    b = build_bounds(state(70, 40 * DT + 0.3), P, leader=None, lateral=None, opposite=late)
+    assert b.stale == ("v05",) and b.bounds.opposite_entry_t_s > 100.0
+    entered = lateral_track(range(ROAD.entry_step + 1), arrival=lambda k: k * DT + 0.3)
+    b = build_bounds(state(70, ROAD.entry_step * DT + 0.3), P, leader=None, lateral=None,
+                     opposite=entered)
+    assert b.stale == () and b.bounds.opposite_entry_t_s == pytest.approx(ROAD.entry_step * DT)

@@ -1,35 +1,51 @@
-"""The safe-state rule: what a CAV assumes of a predecessor whose information is stale.
+"""The safe-state rule: what a CAV assumes of a predecessor whose information may be out of date.
 
 A CAV's bounds come from its predecessors' plans (``neighbours.build_bounds``). A plan is a
-promise only while it is fresh: a predecessor publishes a new plan at every grid position, so
-the plan made at position k̄ is due to be replaced at the plan's own predicted time of k̄+1.
-Its *overdue time* at the follower's sim time t is t − t̂(k̄+1); past
-``safety.max_overdue_s`` (default 0.5 s) the plan is **stale** (lost messages, a late link, a
-dead process, a lost coordinator), and the bounds assume the worst the predecessor could have
-done since its last known state (position k̄, time t(k̄), speed v(k̄)): brake at a_min down to
-v_min, then crawl at v_min — its **braking envelope**, the latest it can be at every position
-ahead (:func:`braking_envelope`). Behind a stale leader this is a rear-end bound the follower
-can keep only by stopping behind the envelope's rest point; a stale lateral or opposite
-predecessor that has not been seen to leave the merging zone keeps occupying it (its exit
-time on the envelope is ~L/v_min away), so the follower must stop before the merging zone.
+promise only on a perfect channel (the paper's Assumption 1): a predecessor re-plans at every
+grid position and may brake harder than it announced, and on a lossy or late channel the
+follower learns of it late or never. Three rules, in ``neighbours.build_bounds``:
 
-The CAV's fallback is to brake at a_min: with ``safety.stale_rule = "stop_ready"`` (the
-default) the envelope binds only once the CAV could no longer stop short of the obstacle
-(the leader's rest point, or the merging zone's entry, less one grid step) after its next
-step taken at any speed (:func:`can_still_stop`); until then it keeps planning on the last
-plan, always able to fall back. ``"envelope"`` makes it bind at once. It holds the fallback
-until a fresh plan arrives (the normal bounds return at its next step) or the predecessor is
-seen to exit or to vanish (``neighbours``: stopped where last seen, cleared after the
-vanished hold). The ``safe_state`` and ``recovered`` events mark where the envelope starts
-and stops binding.
+1. **Age of information.** The plan made at position k̄ is due to be replaced at the plan's own
+   predicted time of k̄+1; its *overdue time* at the follower's sim time t is t − t̂(k̄+1).
+   Past ``safety.max_overdue_s`` (default 0.5 s) the plan is **stale** (lost messages, a late
+   link, a dead process, a lost coordinator), and the bounds assume the worst the predecessor
+   could have done since its last known state (position k̄, time t(k̄), speed v(k̄)): brake at
+   a_min to v_min, reaching rest at its rest point, and then *stand there* (a CAV in the safe
+   state holds at rest), so it is never past that point before it is seen again
+   (:func:`apply_envelope`, :data:`STANDING_S`). Behind a stale leader the follower must stop
+   behind the rest point; a stale lateral or opposite predecessor not seen to leave the
+   merging zone makes it stop before the zone.
+2. **Commitment** (information that may be late: the predecessor's track is not perfect, a
+   lossy or late channel). A lateral predecessor occupies the merging zone until its exit is
+   *seen* (its plan at L+S has arrived), an opposite one has not entered until its entry is
+   seen (its plan at L). Until then the CAV keeps able to stop before the zone: at its last
+   point to stop, the bound is the predecessor's envelope as in 1, fresh plan or not. A
+   predecessor named by the assignment and never seen (its first plans lost or late, or its
+   entry held) is treated the same way. Facts seen cannot change, so the crossing order, built
+   pair by pair on them, holds for every pair.
+3. **Fallback.** ``safety.stale_rule = "stop_ready"`` (the default): the assumed bound binds
+   only once the CAV could no longer stop short of the obstacle (the rest point, or the
+   merging zone's entry, less one grid step) after its next step at any speed
+   (:func:`can_still_stop`); ``"envelope"`` makes it bind at once; ``"off"`` trusts every
+   plan. A bound that is an assumption, or comes from late information, and that the MPC can
+   only meet with slack is not relaxed (the slack would loosen every other bound too): the
+   CAV brakes instead (``LocalMpc.brake``: a_min, reaching v_min at a grid point), and once
+   at rest it **holds** at its grid position, re-planning every ``safety.hold_step_s``
+   (0.1 s) until its information lets it go (``VehicleController.step``). So it never crawls
+   into the zone on information it does not have, and it leaves as soon as the information
+   is there, not a 20 s crawl step later. After such a stop near the zone v̄ may be out of
+   reach at L+S: the MPC then plans the fastest exit it can (``LocalMpc``; an
+   ``exit_speed`` warning, not a violation).
 
-Positions the predecessor has already passed keep their applied times, and a predecessor
-seen to exit is never stale. A perfect channel never makes a plan stale: a plan is current in
-deterministic mode until the next one is known (the first planned step is exact to < 1 ms).
-``safety.stale_rule = "off"`` trusts every plan (the paper's Assumption 1).
+The ``safe_state`` and ``recovered`` events mark where an assumed bound starts and stops
+binding. Positions the predecessor has already passed keep their applied times, and a
+predecessor seen to exit is never stale. A perfect channel never makes a plan stale nor late
+(a plan is current in deterministic mode until the next one is known), so the paper's runs
+are unchanged bit for bit. A vanished predecessor follows ``neighbours``' vanished rule.
 
-Known limits: v_min > 0 in this model, so "stopped" is a crawl at v_min (2 m take 20 s) and
-a CAV re-plans only at grid positions: a fallback taken costs tens of seconds.
+Known limits: a holding CAV's own plan still shows a crawl at v_min (its followers see it
+overdue and assume it stands); in real time a perfect channel is taken at its word (rule 2
+applies only with a ``[network]`` channel); holds re-plan every ``hold_step_s`` of sim time.
 
 Use::
 
