@@ -101,11 +101,12 @@ def _one_realtime(job: dict) -> dict:
             plans = log.plans
     killed = {vid for vid, ms in plans.items() if ms and ms[-1].status != "exit"}
     violations = a.verdict.violations
-    return {"label": "kills (real time)", "kills": len(job["kills_at_s"]), "lost": 0,
+    # a kill scheduled after its target's exit is skipped (a warning): count those that hit
+    return {"label": "kills (real time)", "kills": len(killed), "lost": 0,
             "violations": len(violations), "kinds": sorted({f.kind for f in violations}),
             "completed": len(a.travel), "survivors": len(sc.vehicles) - len(killed),
-            "mean_tt_s": a.mean_travel_time_s, "safe_state_steps": 0, "cpu_s": wall,
-            "rc": proc.returncode}
+            "mean_tt_s": a.mean_travel_time_s, "safe_state_steps": 0, "cpu_s": 0.0,
+            "wall_s": wall, "rc": proc.returncode}
 
 
 def _kill_schedule(rng: random.Random, vids: list[str], exit_step: int) -> dict[str, int]:
