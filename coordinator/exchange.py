@@ -39,9 +39,10 @@ the "vanished" event is appended to I_X and sent to the dependents, so none of t
 forever.
 
 Forgetting (FIFO, the default order). The book holds what a future CAV can still need, not
-the whole run: a CAV that has finished (exited or vanished) and is no longer the last assigned
-CAV of any direction can never again be named h, q or p, and its dependents have had all of
-its plans, so it is forgotten at the next call that changes the book (not at once: its history
+the whole run: a CAV that has finished (exited or vanished), is no longer the last assigned
+CAV of any direction and has no dependent that is still on the road (which could vanish and
+hand it on: the inheritance above) can never again be named h, q or p, and its dependents
+have had all of its plans, so it is forgotten at the next call that changes the book (not at once: its history
 may still be replayed to the CAV just assigned). So the per-CAV tables hold the CAVs announced
 and not finished, at most four last CAVs (one per direction), and a bounded window of forgotten
 vids (:data:`GONE_WINDOW`, kept to name the drop of a late message from one):
@@ -291,7 +292,12 @@ class ExchangeBook:
         named = set(self._last.values())
         # a rebuild: a set is kept until every rejoining dependent has had what it lacks
         named.update(x for (dep, x) in self._have if dep not in self._complete)
-        for vid in [v for v in self._finished if v not in named]:
+        # a dependent that may still vanish would hand vid on to its own dependents (the
+        # inheritance of ``vanished``), who then need vid's history: keep vid until none may
+        inheritable = {v for v in self._finished
+                       if any(d in self._cavs and d not in self._finished
+                              for d in self._cavs[v].dependents)}
+        for vid in [v for v in self._finished if v not in named and v not in inheritable]:
             self._finished.discard(vid)
             cav = self._cavs.pop(vid)
             self._order.pop(vid, None)

@@ -115,3 +115,14 @@ def test_a_seeded_campaign_of_random_kills_leaves_the_survivors_safe(seed):
     assert a.verdict.violations == []
     assert set(a.incomplete) == set(result.killed) == set(kills)
     assert set(a.travel) == set(vids) - set(kills)  # every survivor completes
+
+
+def test_a_vanished_cav_hands_on_a_predecessor_the_scheduler_has_already_finished():
+    # v06 dies at k=3; its leader v05 has run its whole trip in the scheduler by then, but is
+    # still on the road at v06's sim time: v07 (opposite to v05) must inherit it, so the book
+    # keeps v05 while a dependent of it may still vanish (a 50-run campaign found this case)
+    kills = {"v06": 3, "v01": 45, "v08": 71}
+    result = run_inprocess(SC, P, kills=kills)
+    a = assess(result.plans, P, scenario=SC)
+    assert a.verdict.violations == []
+    assert any(vid == "v05" for vid, _ in result.plans["v07"][70].used)

@@ -245,11 +245,13 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
     speed = state.speed_mps(params.body.mass_kg)
 
     def times(track: PredecessorTrack, at: np.ndarray, obstacle_m: float | None,
-              seen_step: int | None = None):
+              seen_step: int | None = None, must_see: bool = False):
         """``obstacle_m``: where this CAV must stop short of if the plan is stale (None: the
         predecessor's rest point on its envelope); ``seen_step``: for a lateral or opposite
         predecessor, the grid position it must be seen to have passed (``safe_state``, the
-        commitment rule) before this CAV may pass its last point to stop."""
+        commitment rule) before this CAV may pass its last point to stop: on late
+        information, or always (``must_see``) for a predecessor inherited from a vanished one,
+        whose plans this CAV was not built to follow and which will not wait for it."""
         view = track.known_at(state.t_s)
         t, v, u = view.times_at(at, state.t_s, latest=latest)
         late[0] = late[0] or not track.perfect
@@ -259,7 +261,8 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
             return t, v, u
         if rule == "off" or (obstacle_m is not None and here_m >= obstacle_m):
             return t, v, u
-        if seen_step is not None and not track.perfect and not passed(view, seen_step):
+        if seen_step is not None and (must_see or not track.perfect) \
+                and not passed(view, seen_step):
             # information that may be late: the plan is no promise until the fact is seen
             if rule == "envelope" or not can_still_stop(here_m, speed, obstacle_m, params):
                 if view.plans:
@@ -310,11 +313,11 @@ def build_bounds(state: VehicleState, params: Params, *, leader: PredecessorTrac
             rear_v = np.where(in_road, np.fmin(rear_v, v), np.nan)
         elif role == "lateral":
             t, _, u = times(track, np.array([road.exit_step]), road.control_zone_m,
-                            road.exit_step)
+                            road.exit_step, must_see=True)
             lat_exit = later(lat_exit, t[0])
         else:
             t, _, u = times(track, np.array([road.entry_step, road.exit_step]),
-                            road.control_zone_m, road.entry_step)
+                            road.control_zone_m, road.entry_step, must_see=True)
             opp_entry = later(opp_entry, t[0])
             opp_exit = later(opp_exit, t[1])
         if u:
