@@ -299,16 +299,21 @@ class SafetySettings:
     A predecessor plan is *stale* at the follower's sim time t when the predecessor's next plan
     (due when it reaches its next grid position, at the plan's own predicted time) is overdue
     by more than ``max_overdue_s``; bounds from a stale plan assume the worst the predecessor
-    could have done since: brake at a_min from its last known state, then crawl at v_min.
+    could have done since: brake at a_min from its last known state to rest, and stand there.
+    A CAV that cannot keep such a bound brakes, and at rest holds, re-planning every
+    ``hold_step_s``.
     """
 
     max_overdue_s: float = 0.5  # [s, sim] [chosen] age beyond a plan's due update
     # "stop_ready": the envelope binds once the CAV could not otherwise still stop in time;
     # "envelope": it binds at once; "off": trust every plan (the paper's Assumption 1)
     stale_rule: str = "stop_ready"
+    # [s, sim] [chosen] a CAV stopped in the safe state re-plans this often while it stands
+    # (one V2X message period): it leaves as soon as the information it waits for is there
+    hold_step_s: float = 0.1
 
     def __post_init__(self) -> None:
-        _positive("safety", max_overdue_s=self.max_overdue_s)
+        _positive("safety", max_overdue_s=self.max_overdue_s, hold_step_s=self.hold_step_s)
         if self.stale_rule not in ("stop_ready", "envelope", "off"):
             raise ConfigError(f"safety.stale_rule must be 'stop_ready', 'envelope' or 'off', got "
                               f"{self.stale_rule!r}")

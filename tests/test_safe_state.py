@@ -10,7 +10,7 @@ from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
 from signalfree.common.plant import VehicleState
 from signalfree.vehicle_agent.neighbours import PredecessorTrack, build_bounds
-from signalfree.vehicle_agent.safe_state import braking_envelope, can_still_stop
+from signalfree.vehicle_agent.safe_state import STANDING_S, braking_envelope, can_still_stop
 
 P = Params()
 ROAD = P.road
@@ -71,7 +71,13 @@ def test_a_stale_leader_gives_its_braking_envelope_beyond_its_last_known_positio
     n = me.k + 1 + np.arange(ROAD.horizon_steps)
     t_env, v_env = braking_envelope(10 * DT, V, (n - 10) * ROAD.ds_m, ROAD)
     ahead = n > 10
-    np.testing.assert_allclose(b.bounds.rear_t_s[ahead], t_env[ahead])
+    # up to its rest point the envelope brakes at a_min; past it the leader may stand (a CAV
+    # in the safe state holds at rest): never before it is seen again
+    rest = ahead & ((n - 10) * ROAD.ds_m <= (V**2 - ROAD.v_min_mps**2) / (2 * abs(ROAD.a_min_mps2)))
+    standing = ahead & ~rest
+    assert rest.any() and standing.any()
+    np.testing.assert_allclose(b.bounds.rear_t_s[rest], t_env[rest])
+    np.testing.assert_allclose(b.bounds.rear_t_s[standing], 10 * DT + STANDING_S)
     np.testing.assert_allclose(b.bounds.rear_v_mps[ahead], v_env[ahead])
     np.testing.assert_allclose(b.bounds.rear_t_s[~ahead], (n * DT)[~ahead])  # its past stays
 
@@ -102,9 +108,8 @@ def test_a_stale_lateral_predecessor_keeps_the_merging_zone_until_its_exit_is_se
     me = state(70, 40 * DT + 0.8)  # 10 m before the merging zone: it must stop before it
     b = build_bounds(me, P, leader=None, lateral=lateral, opposite=None)
     assert b.stale == ("v05",)
-    t_exit, _ = braking_envelope(40 * DT, V, np.array([(ROAD.exit_step - 40) * ROAD.ds_m]), ROAD)
-    assert b.bounds.lateral_exit_t_s == pytest.approx(t_exit[0])
-    assert b.bounds.lateral_exit_t_s > 100.0  # ~L/v_min away: stop before the zone
+    # its exit is past the rest point of its envelope: it may stand, so stop before the zone
+    assert b.bounds.lateral_exit_t_s == pytest.approx(40 * DT + STANDING_S)
 
 
 def test_a_delayed_plan_is_unknown_before_it_arrives():
@@ -131,3 +136,54 @@ def test_safety_settings_are_checked():
         P.replace(safety={"stale_rule": "hope"})
     with pytest.raises(ConfigError, match="max_overdue_s"):
         P.replace(safety={"max_overdue_s": 0.0})
+
+
+def lateral_track(ks, arrival):
+    tr = PredecessorTrack("v05", P)
+    for k in ks:
+        assert tr.add(plan("v05", k), arrival(k))
+    return tr
+
+
+def test_a_lateral_predecessor_never_seen_keeps_the_merging_zone():
+    # named by the assignment, its first plans still on their way (or its entry held)
+    unseen = lateral_track(range(3), arrival=lambda k: 50.0 + k)
+    t = 10.0
+    far = build_bounds(state(10, t), P, leader=None, lateral=unseen, opposite=None)
+    assert far.stale == () and far.bounds.lateral_exit_t_s is None  # it can still stop
+    near = build_bounds(state(70, t), P, leader=None, lateral=unseen, opposite=None)
+    assert near.stale == ("v05",) and near.assumed == ("v05",)
+    assert near.bounds.lateral_exit_t_s == pytest.approx(t + STANDING_S)
+
+
+def test_on_late_information_a_plan_is_no_promise_until_the_fact_is_seen():
+    # every plan 0.3 s late (fresh: nothing overdue by 0.5 s), its exit not yet seen
+    late = lateral_track(range(60), arrival=lambda k: k * DT + 0.3)
+    me = state(70, 40 * DT + 0.3)
+    b = build_bounds(me, P, leader=None, lateral=late, opposite=None)
+    assert b.late and b.stale == ("v05",)  # at its last point to stop: the envelope binds
+    assert b.bounds.lateral_exit_t_s > 100.0
+    far = build_bounds(state(40, 40 * DT + 0.3), P, leader=None, lateral=late, opposite=None)
+    assert far.stale == () and far.bounds.lateral_exit_t_s == pytest.approx(ROAD.exit_step * DT)
+    # on a perfect channel the same plan is a promise (the paper's Assumption 1)
+    perfect = lateral_track(range(60), arrival=lambda k: None)
+    b = build_bounds(me, P, leader=None, lateral=perfect, opposite=None)
+    assert not b.late and b.stale == ()
+    assert b.bounds.lateral_exit_t_s == pytest.approx(ROAD.exit_step * DT)
+
+
+def test_once_its_exit_is_seen_the_lateral_predecessor_binds_by_its_record():
+    seen = lateral_track(range(ROAD.exit_step + 1), arrival=lambda k: k * DT + 0.3)
+    me = state(70, ROAD.exit_step * DT + 0.3)
+    b = build_bounds(me, P, leader=None, lateral=seen, opposite=None)
+    assert b.stale == () and b.bounds.lateral_exit_t_s == pytest.approx(ROAD.exit_step * DT)
+
+
+def test_an_opposite_predecessor_must_be_seen_to_enter():
+    late = lateral_track(range(60), arrival=lambda k: k * DT + 0.3)
+    b = build_bounds(state(70, 40 * DT + 0.3), P, leader=None, lateral=None, opposite=late)
+    assert b.stale == ("v05",) and b.bounds.opposite_entry_t_s > 100.0
+    entered = lateral_track(range(ROAD.entry_step + 1), arrival=lambda k: k * DT + 0.3)
+    b = build_bounds(state(70, ROAD.entry_step * DT + 0.3), P, leader=None, lateral=None,
+                     opposite=entered)
+    assert b.stale == () and b.bounds.opposite_entry_t_s == pytest.approx(ROAD.entry_step * DT)

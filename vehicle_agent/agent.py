@@ -110,6 +110,11 @@ class AgentCore:
         self.published: list[bytes] = []  # its own plans as published, for a rejoin
         self.rejoins = 0  # rejoins sent (a restarted coordinator)
         self.rejoin_acks = 0  # its assignment re-sent: a restarted coordinator has its rejoin
+        # [s sim] when the assignment reached it (a lossy, late channel): it cannot enter the
+        # control zone before it knows whose plans bound it
+        self.assign_known_s = -math.inf
+        self.hold_steps = 0  # re-plans stood at rest in the safe state (each hold_step_s)
+        self._hold_key: tuple | None = None  # what it knew at its last hold
 
     # -- bus --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -121,8 +126,8 @@ class AgentCore:
         """Subscribe to its assign and relay keys, then declare its liveliness token (its
         readiness: whoever sees the token knows the subscriptions are in place)."""
         vid = self.spec.vid
-        self._handles.append(self.bus.subscribe(self.keys.assign(vid), self._on_assign,
-                                                self._on_oversized, self._on_limited))
+        self._handles.append(subscribe_timed(self.bus, self.keys.assign(vid), self._on_assign,
+                                             self._on_oversized, self._on_limited))
         self._handles.append(subscribe_timed(self.bus, self.keys.relay(vid), self._on_relay,
                                              self._on_oversized, self._on_limited))
         self._token = self.bus.liveliness_token(self.keys.alive(self.spec.vid))
@@ -211,7 +216,8 @@ class AgentCore:
     def _on_limited(self, key: str) -> None:
         self._drop(DropReason.RATE_LIMITED, f"above the rate limit on {self.keys.strip(key)}")
 
-    def _on_assign(self, key: str, payload: bytes) -> None:
+    def _on_assign(self, key: str, payload: bytes, delay_s: float | None = 0.0) -> None:
+        """An assignment; ``delay_s`` its fate on the channel (reliable: never None there)."""
         try:
             msg = decode_message(payload)
         except MessageError as exc:
@@ -235,6 +241,8 @@ class AgentCore:
                 self.rejoin_acks += 1  # the answer to a complete rejoin
             if self.assign is None:
                 self.assign = msg
+                if not self.realtime and delay_s:  # sim time: it is known from t + delay on
+                    self.assign_known_s = msg.t + delay_s
                 for m in [msg, *self.changes]:
                     for vid in (m.leader, m.lateral, m.opposite):
                         if vid is not None and vid not in self.tracks:
@@ -325,6 +333,7 @@ class AgentCore:
             self.bus.publish(self.keys.agent_event(self.spec.vid), EventMessage(
                 EventName.ENTRY_UNCHECKED, self.spec.vid, t_entry, self.spec.vid,
                 {"leader": a.leader}).encode())
+        t_entry = max(t_entry, self.assign_known_s)
         self.entered = True
         self.hold_s_applied = t_entry - self.spec.admit_s
         if self.hold_s_applied > 0:
@@ -362,8 +371,11 @@ class AgentCore:
     def _track(self, vid: str | None) -> PredecessorTrack | None:
         return self.tracks.get(vid) if vid else None
 
-    def advance(self) -> PlanMessage:
-        """Run step k: solve, publish the plan of k, apply; or publish the exit at L+S."""
+    def advance(self) -> PlanMessage | None:
+        """Run step k: solve, publish the plan of k, apply; or publish the exit at L+S.
+
+        None: the CAV stands in the safe state (``VehicleController.step``); its sim time
+        moved on by ``safety.hold_step_s`` and nothing was published: call again when ready."""
         a = self.assign
         state = self.ctl.state
         mass = self.p.body.mass_kg
@@ -386,7 +398,27 @@ class AgentCore:
                                 inherited=[(role, self.tracks[vid])
                                            for vid, role in self.inherited.items()])
         self._note_safe_state(prov.stale, state.t_s)
-        step = self.ctl.step(prov.bounds)
+        hold_s = self.p.safety.hold_step_s
+        # standing, and nothing it knows has changed since the last re-plan, which lacked more
+        # delay than one more hold gives: stand on without solving again (the bounds are
+        # relative to its clock, so each hold takes hold_s off what is lacking)
+        key = self._information_key(prov, state.t_s)
+        if self._hold_key == key and self.ctl.at_rest \
+                and self.ctl.hold_slack_s > hold_s + self.p.solver.slack_tol_s:
+            self.ctl.hold(hold_s)
+            self.ctl.hold_slack_s -= hold_s
+            self.hold_steps += 1
+            return None
+        # a bound that is an assumption (safe_state), or comes from information that may be
+        # late, and cannot be kept: brake, the fallback, or, once stopped, stand until the
+        # information it waits for is there
+        step = self.ctl.step(prov.bounds, brake_on_slack=bool(prov.assumed) or prov.late,
+                             hold_s=self.p.safety.hold_step_s)
+        if step is None:
+            self.hold_steps += 1
+            self._hold_key = key
+            return None
+        self._hold_key = None
         r = step.result
         msg = PlanMessage(**common, pred_t=tuple(map(float, r.pred_t_s)),
                           pred_E=tuple(map(float, r.pred_energy_j)), solve_ms=r.solve_ms,
@@ -401,6 +433,12 @@ class AgentCore:
             self.published.append(payload)
         self.bus.publish(self.keys.plan(self.spec.vid), payload)
 
+
+    def _information_key(self, prov, t_s: float) -> tuple:
+        """What this CAV knows of its predecessors at ``t_s``, as far as its bounds go."""
+        return (prov.used, prov.stale, prov.assumed,
+                tuple((vid, len(track.known_at(t_s).plans), track.vanished_at_s)
+                      for vid, track in sorted(self.tracks.items())))
 
     def _note_safe_state(self, stale: tuple[str, ...], t_s: float) -> None:
         """Log and publish the changes of the safe state (``safe_state``): entered, recovered."""
@@ -474,6 +512,8 @@ def main(config: AgentConfig) -> int:
                 if realtime:
                     time.sleep(max(0.0, wall_of(core.ctl.state.t_s) - time.time()))
                 plan = core.advance()
+                if plan is None:  # standing in the safe state: its sim time moved on
+                    continue
                 if plan.k == config.crash_at_k:
                     _crash(spec.vid, plan.k)
                 if crash_at_s is not None and plan.t >= crash_at_s:
@@ -548,15 +588,16 @@ class _CoordinatorWatch:
 def channel_for(bus: Bus, keys: RunKeys, vid: str, network: dict | ChannelParams | None, *,
                 realtime: float | None = None) -> Bus:
     """The bus CAV ``vid`` receives through: ``bus`` itself on a perfect channel, else a
-    :class:`~signalfree.common.channel.ChannelBus` on its relayed plans (sim time when
+    :class:`~signalfree.common.channel.ChannelBus` on its assignments and relayed plans and
+    events (sim time when
     ``realtime`` is None, else wall time at that speed-up). Close it (a no-op on ``bus``)."""
     params = (network if isinstance(network, ChannelParams)
               else ChannelParams.from_dict(network or {}))
     if params.perfect:
         return _Unclosed(bus)
-    relay = keys.relay(vid)
+    inputs = {keys.relay(vid), keys.assign(vid)}  # everything a CAV receives
     return ChannelBus(bus, params, receiver=vid, mode="sim" if realtime is None else "wall",
-                      applies=lambda key: key == relay, speedup=realtime or 1.0)
+                      applies=lambda key: key in inputs, speedup=realtime or 1.0)
 
 
 class _Unclosed:
