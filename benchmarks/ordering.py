@@ -37,7 +37,7 @@ def mean_row(rows: list[Row]) -> Row:
     return Row(first.name, sum(r.n for r in rows), avg("mean_s"), avg("p95_s"),
                None if first.violations is None else sum(r.violations for r in rows),
                None if first.reordered is None else sum(r.reordered for r in rows),
-               avg("decision_cpu_p99_ms"))
+               avg("decision_cpu_p99_ms"), avg("stops_per_veh"), avg("throughput_veh_h"))
 
 
 def decision_cpu_ms(order: str, rate_veh_h_lane: float, n: int = 2000, seed: int = 5,

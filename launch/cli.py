@@ -84,6 +84,8 @@ COMMANDS: dict[str, CommandSpec] = {
                                       "SUMO's signals on the same arrivals: one table"),
     "optimum": CommandSpec("optimum", "the centralised optimum of a log's arrivals and order "
                                       "against the DMPC's cost"),
+    "baseline": CommandSpec("baseline", "SUMO's actuated and static signals and the "
+                                        "conflict-free floor on a log's own arrivals"),
 }
 
 Handler = Callable[[argparse.Namespace], int]

@@ -17,12 +17,13 @@ What is built, from the run's own geometry (``params.road``):
 **Travel time** is counted as the assessment counts it: the time the vehicle's front leaves
 the junction (first reaches its outgoing edge, interpolated within the 0.1 s step) minus its
 ``arrival_s``; a blocked insertion is waiting, so it is included. Vehicles that never leave
-are counted apart.
+are counted apart. **Stops** are counted on the car's speed before it leaves the junction
+(``analysis/trips.count_stops``: falling below 0.5 m/s), from the FCD output at every step.
 
 Use::
 
     res = run_sumo(scenario, params, "actuated")      # SumoResult
-    res.travel_s["v03"], res.mean_s
+    res.travel_s["v03"], res.exit_s["v03"], res.stops["v03"], res.mean_s
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ import numpy as np
 from signalfree.common.errors import ConfigError, SignalfreeError
 from signalfree.common.params import Params
 from signalfree.common.scenario import Scenario
+from signalfree.launch.analysis.trips import count_stops
 
 SIGNAL_TYPES = ("actuated", "static")
 STEP_S = 0.1  # [s] SUMO's step
@@ -52,6 +54,8 @@ class SumoResult:
     signal: str
     travel_s: dict = field(default_factory=dict)  # vid -> exit − arrival [s]
     incomplete: tuple = ()  # vids that did not leave the junction
+    exit_s: dict = field(default_factory=dict)  # vid -> its front reached the outgoing edge [s]
+    stops: dict = field(default_factory=dict)  # vid -> stops before it left the junction
 
     @property
     def mean_s(self) -> float | None:
@@ -151,15 +155,20 @@ def run_sumo(scenario: Scenario, params: Params, signal: str = "actuated",
                "--step-length", str(STEP_S), "--fcd-output", str(fcd), "--seed", "0",
                "--no-step-log", "true", "--no-warnings", "true", "--time-to-teleport", "-1",
                "--max-depart-delay", "-1"], work)
-        exits = _exit_times(fcd, {v.vid: ROUTES[v.direction][1] for v in scenario.vehicles})
+        exits, speeds = _exit_times(fcd, {v.vid: ROUTES[v.direction][1]
+                                          for v in scenario.vehicles})
     travel = {v.vid: exits[v.vid] - v.arrival_s for v in scenario.vehicles if v.vid in exits}
     incomplete = tuple(v.vid for v in scenario.vehicles if v.vid not in exits)
-    return SumoResult(signal, travel, incomplete)
+    stops = {vid: count_stops(speeds.get(vid, ())) for vid in exits}
+    return SumoResult(signal, travel, incomplete, {vid: exits[vid] for vid in travel}, stops)
 
 
-def _exit_times(fcd: Path, out_edge: dict[str, str]) -> dict[str, float]:
-    """vid -> time its front first reaches its outgoing edge (interpolated) [s]."""
+def _exit_times(fcd: Path, out_edge: dict[str, str]) -> tuple[dict[str, float],
+                                                              dict[str, list[float]]]:
+    """(vid -> time its front first reaches its outgoing edge (interpolated) [s],
+    vid -> its speed at every step before that [m/s])."""
     exits: dict[str, float] = {}
+    speeds: dict[str, list[float]] = {}
     for _, elem in ET.iterparse(fcd, events=("end",)):
         if elem.tag != "timestep":
             continue
@@ -168,9 +177,12 @@ def _exit_times(fcd: Path, out_edge: dict[str, str]) -> dict[str, float]:
             vid = veh.get("id")
             if vid in exits or vid not in out_edge:
                 continue
+            speed = float(veh.get("speed"))
             if veh.get("lane", "").rsplit("_", 1)[0] == out_edge[vid]:
-                pos, speed = float(veh.get("pos")), float(veh.get("speed"))
+                pos = float(veh.get("pos"))
                 back = pos / speed if speed > 0 else 0.0
                 exits[vid] = t - min(back, STEP_S)
+            else:
+                speeds.setdefault(vid, []).append(speed)
         elem.clear()
-    return exits
+    return exits, speeds

@@ -11,6 +11,9 @@ Use::
     trips = trips_from_plans({"v01": [PlanMessage, ...], ...})   # {vid: Trip}
     trips["v01"].t_s, trips["v01"].complete, trips["v01"].trajectory()
 
+``count_stops(trip.v_mps)`` counts a trajectory's stops (speed falling below
+``STOP_SPEED_MPS``), for a signalfree trip and a SUMO car alike.
+
 Repeated steps (the same k twice) keep the first message and are counted in
 ``Trip.duplicate_steps``. Travel times are not a property of a trip alone: the arrival time
 is the scenario's, so they are computed by the assessment.
@@ -24,6 +27,19 @@ from typing import Mapping, Sequence
 import numpy as np
 from signalfree.common.messages import STATUS_EXIT, PlanMessage
 from signalfree.launch.analysis.safety import Trajectory
+
+# [m/s] a stop: the speed falls below this. v_min is 0.1 m/s, so a CAV can crawl without ever
+# reaching SUMO's own halting speed (0.1 m/s); a crawl under 0.5 m/s is counted as a stop.
+STOP_SPEED_MPS = 0.5
+
+
+def count_stops(v_mps, threshold_mps: float = STOP_SPEED_MPS) -> int:
+    """How many times the speed series falls from ≥ ``threshold_mps`` to below it (a series
+    that starts below it counts one stop)."""
+    below = np.asarray(v_mps, dtype=float) < threshold_mps
+    if not below.size:
+        return 0
+    return int(below[0]) + int(np.count_nonzero(below[1:] & ~below[:-1]))
 
 
 @dataclass(frozen=True)
