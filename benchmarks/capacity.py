@@ -21,7 +21,7 @@ Run::
 
     python benchmarks/capacity.py [--duration 600] [--rates 300,500,700,900,1100,1200]
         [--policies fifo,mindelay,sumo] [--seed 1] [--fleet mixed] [--cache DIR]
-        [--figure docs/capacity.png] [--out docs/capacity.json] [--json]
+        [--figure docs/capacity.png [--overlay 3600]] [--out docs/capacity.json] [--json]
 """
 
 from __future__ import annotations
@@ -99,8 +99,9 @@ def figures(point: dict, solo: dict[str, float], duration_s: float) -> dict:
 
 
 def study(rates, names, *, duration_s: float, seed: int, fleet: str, cache: Path,
-          solo_points: int, params: Params, log=print) -> dict:
-    """{name: {rate: figures}} (points from the cache where they are there)."""
+          solo_points: int, params: Params, log=print, run: bool = True) -> dict:
+    """{name: {rate: figures}} (points from the cache where they are there; ``run=False``:
+    only those)."""
     cache.mkdir(parents=True, exist_ok=True)
     table_path = cache / f"solo-{solo_points}.json"
     if table_path.exists():
@@ -119,6 +120,8 @@ def study(rates, names, *, duration_s: float, seed: int, fleet: str, cache: Path
             path = cache / f"{name}-r{rate}-d{duration_s:g}-s{seed}-{fleet}.json"
             if path.exists():
                 point = json.loads(path.read_text())
+            elif not run:
+                continue
             else:
                 log(f"running {name} at {rate} veh/h/lane, {len(scenario.vehicles)} arrivals",
                     flush=True)
@@ -128,11 +131,18 @@ def study(rates, names, *, duration_s: float, seed: int, fleet: str, cache: Path
     return out
 
 
-def saturation(rows: dict) -> dict[str, float | None]:
+def saturation_label(pts: dict, rates) -> str:
+    """The saturation rate as a sentence part: "900", "<= 900" (a lower rate of the sweep was
+    not run), "> 1100" (none of the rates run is saturated), "-" (nothing run)."""
     from signalfree.launch.analysis.saturation import SaturationVerdict
 
-    return {name: saturation_rate({r: SaturationVerdict(**f["verdict"]) for r, f in pts.items()})
-            for name, pts in rows.items()}
+    done = [r for r in rates if r in pts]
+    if not done:
+        return "-"
+    s = saturation_rate({r: SaturationVerdict(**pts[r]["verdict"]) for r in done})
+    if s is None:
+        return f"> {max(done)}"
+    return f"{s:g}" if all(r in pts for r in rates if r < s) else f"<= {s:g}"
 
 
 def label(name: str) -> str:
@@ -140,8 +150,6 @@ def label(name: str) -> str:
 
 
 def format_table(rows: dict, rates) -> str:
-    sat = saturation(rows)
-
     def cell(f):
         if f is None or f["mean_delay_s"] is None:
             return "-"
@@ -151,32 +159,40 @@ def format_table(rows: dict, rates) -> str:
     header = f"{'mean delay [s]':24}" + "".join(f"{r:>9}" for r in rates) + f"{'saturates at':>14}"
     lines = [header]
     for name, pts in rows.items():
-        s = sat[name]
         lines.append(f"{label(name):24}" + "".join(f"{cell(pts.get(r)):>9}" for r in rates)
-                     + f"{(f'{s:g}' if s is not None else f'> {max(rates)}'):>14}")
+                     + f"{saturation_label(pts, rates):>14}")
     return "\n".join(lines)
 
 
-def plot(rows: dict, rates, path: Path, duration_s: float) -> None:
+def plot(rows: dict, rates, path: Path, duration_s: float, overlay: dict | None = None,
+         overlay_s: float | None = None) -> None:
+    """Mean delay and queue trend against the rate; ``overlay``: the rows of another horizon
+    (dashed). One colour per policy; x marks a saturated point."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
-    for name, pts in rows.items():
-        rs = [r for r in rates if r in pts and pts[r]["mean_delay_s"] is not None]
-        ax.plot(rs, [pts[r]["mean_delay_s"] for r in rs], marker="o", label=label(name))
-        bx.plot(rs, [pts[r]["verdict"]["trend_veh_per_min"] for r in rs], marker="o",
-                label=label(name))
-        sat = [r for r in rs if pts[r]["verdict"]["saturated"]]
-        ax.plot(sat, [pts[r]["mean_delay_s"] for r in sat], "kx", ms=10)
+    colours = {name: f"C{i}" for i, name in enumerate(dict.fromkeys([*rows, *(overlay or {})]))}
+    for study_rows, horizon_s, style in ((rows, duration_s, "-o"), (overlay or {}, overlay_s, "--s")):
+        for name, pts in study_rows.items():
+            rs = [r for r in rates if r in pts and pts[r]["mean_delay_s"] is not None]
+            if not rs:
+                continue
+            tag = f"{label(name)}, {horizon_s / 60:g} min"
+            ax.plot(rs, [pts[r]["mean_delay_s"] for r in rs], style, color=colours[name],
+                    label=tag)
+            bx.plot(rs, [pts[r]["verdict"]["trend_veh_per_min"] for r in rs], style,
+                    color=colours[name], label=tag)
+            sat = [r for r in rs if pts[r]["verdict"]["saturated"]]
+            ax.plot(sat, [pts[r]["mean_delay_s"] for r in sat], "kx", ms=10)
     ax.axhline(DELAY_LIMIT_S, color="grey", ls=":", lw=1)
     ax.set(xlabel="arrival rate [veh/h/lane]", ylabel="mean delay [s]", yscale="log",
-           title=f"mean delay ({duration_s / 60:g} min of arrivals; x: saturated)")
+           title="mean delay (x: saturated)")
     bx.set(xlabel="arrival rate [veh/h/lane]", ylabel="queue trend [veh/min]",
-           title="trend of N(t) over the last half")
-    ax.legend()
+           title="trend of N(t) over the last half of the horizon")
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
@@ -193,6 +209,10 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path(".capacity-cache"))
     ap.add_argument("--figure", type=Path)
     ap.add_argument("--out", type=Path, help="write the figures as JSON here")
+    ap.add_argument("--overlay", type=float, metavar="D",
+                    help="[s] also draw the cached points of this horizon (nothing is run)")
+    ap.add_argument("--no-run", dest="run", action="store_false",
+                    help="run nothing: the table and figure of the cached points only")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     rates = [int(r) for r in args.rates.split(",") if r.strip()]
@@ -208,13 +228,17 @@ def main() -> None:
             print("SUMO is not installed (pip install 'signalfree[sumo]'): no SUMO row")
             names.remove(SUMO)
     rows = study(rates, names, duration_s=args.duration, seed=args.seed, fleet=args.fleet,
-                 cache=args.cache, solo_points=args.solo_points, params=Params())
+                 cache=args.cache, solo_points=args.solo_points, params=Params(), run=args.run)
     result = {"duration_s": args.duration, "seed": args.seed, "fleet": args.fleet,
-              "rates": rates, "rows": rows, "saturation_rate": saturation(rows)}
+              "rates": rates, "rows": rows,
+              "saturation_rate": {n: saturation_label(p, rates) for n, p in rows.items()}}
     if args.out:
         args.out.write_text(json.dumps(result, indent=2) + "\n")
     if args.figure:
-        plot(rows, rates, args.figure, args.duration)
+        overlay = None if args.overlay is None else study(
+            rates, names, duration_s=args.overlay, seed=args.seed, fleet=args.fleet,
+            cache=args.cache, solo_points=args.solo_points, params=Params(), run=False)
+        plot(rows, rates, args.figure, args.duration, overlay, args.overlay)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
