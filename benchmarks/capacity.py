@@ -175,7 +175,8 @@ def plot(rows: dict, rates, path: Path, duration_s: float, overlay: dict | None 
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 4))
     colours = {name: f"C{i}" for i, name in enumerate(dict.fromkeys([*rows, *(overlay or {})]))}
-    for study_rows, horizon_s, style in ((rows, duration_s, "-o"), (overlay or {}, overlay_s, "--s")):
+    for study_rows, horizon_s, style in ((rows, duration_s, "-o"),
+                                         (overlay or {}, overlay_s, "--s")):
         for name, pts in study_rows.items():
             rs = [r for r in rates if r in pts and pts[r]["mean_delay_s"] is not None]
             if not rs:
