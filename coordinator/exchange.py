@@ -505,6 +505,11 @@ class ExchangeBook:
         cav = self._cavs.get(vid)
         return cav is not None and cav.vanished
 
+    def announced_pid(self, vid: str) -> int | None:
+        """The pid ``vid`` announced itself with (None if not held)."""
+        cav = self._cavs.get(vid)
+        return None if cav is None else cav.announce.pid
+
     def last_sim_time(self, vid: str) -> float | None:
         """Sim time of the last message known from ``vid`` (plan, else announcement)."""
         cav = self._cavs.get(vid)

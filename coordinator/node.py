@@ -48,6 +48,7 @@ from signalfree.common.messages import (
     decode_message,
 )
 from signalfree.common.params import RoadParams
+from signalfree.common.processes import process_running
 from signalfree.common.signals import SignalStop
 from signalfree.common.vocabulary import DropReason, EventName
 from signalfree.common.zenoh_security import NodeSecurity
@@ -128,6 +129,12 @@ class Coordinator:
     (default :func:`thread_timer`; tests pass a fake and fire it themselves). It is called
     under the coordinator's lock, so it must not call ``fn`` before returning.
     ``plan_limits``: the road's limits the plans are checked against (``plan_check``).
+    ``process_running``: ``pid -> bool``, whether a CAV's process (the pid it announced) still
+    runs, when the CAVs run on this host (``signalfree run``; ``common/processes.py``); None
+    (the default): not known. With it, a token that goes while its process still runs (its
+    session lost its lease under load and will reconnect) is not a vanishing: the grace is
+    waited again, and the CAV vanishes once its process has ended, or once its token has
+    been gone ``alive_timeout_s`` [s on ``clock``] (a hung process).
     ``emit_drop_events``: also publish ``EventMessage(event="dropped")`` events, so a drop
     shows in the run's log and not only in this process's counters: at most one per reason
     per ``drop_interval_s`` [s on ``clock``], with the count it stands for
@@ -143,7 +150,9 @@ class Coordinator:
                  lane_margin_s: float | None = None,
                  plan_limits: PlanLimits | None = None,
                  drop_interval_s: float = DEFAULT_INTERVAL_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 process_running: Callable[[int], bool] | None = None,
+                 alive_timeout_s: float = 30.0) -> None:
         if not (isinstance(vanish_grace_s, (int, float)) and math.isfinite(vanish_grace_s)
                 and vanish_grace_s >= 0):
             raise ConfigError(f"vanish_grace_s must be a number >= 0, got {vanish_grace_s!r}")
@@ -163,6 +172,10 @@ class Coordinator:
         self._token: Handle | None = None
         self._timer = timer
         self._timers: dict[str, PendingCall] = {}
+        self._process_running = process_running
+        self._alive_timeout_s = float(alive_timeout_s)
+        self._clock = clock
+        self._gone_at: dict[str, float] = {}  # vid -> clock() when its token went (pid checks)
         self._alive: set[str] = set()
         self._started = False
         self._closed = False
@@ -253,7 +266,7 @@ class Coordinator:
         liveliness and vanish-timer tables): bounded by the live CAVs plus a constant."""
         with self._lock:
             return {**self._book.held(), "alive": len(self._alive),
-                    "timers": len(self._timers)}
+                    "timers": len(self._timers), "gone_at": len(self._gone_at)}
 
     def waiting_for(self) -> tuple[str, ...]:
         """Roster CAVs not yet announced that hold back the next assignment."""
@@ -352,6 +365,7 @@ class Coordinator:
                 if decision.left:
                     self._drop_events(self._tally.flush())  # before the recorder may stop
                     timer = self._timers.pop(plan.vid, None)
+                    self._gone_at.pop(plan.vid, None)
                     if timer is not None:
                         timer.cancel()
                     self._event(EventMessage(event=EventName.LEFT, vid=plan.vid, t=plan.t,
@@ -364,6 +378,7 @@ class Coordinator:
             return
         with self._lock:
             self._alive.add(vid)
+            self._gone_at.pop(vid, None)
             timer = self._timers.pop(vid, None)  # the token came back within the grace
         if timer is not None:
             timer.cancel()
@@ -377,10 +392,11 @@ class Coordinator:
             if self._closed:
                 return
             self._alive.discard(vid)
+            if self._process_running is not None:
+                self._gone_at.setdefault(vid, self._clock())
             if self._grace > 0:
                 if vid not in self._timers:
-                    vanish = self._guard(self._vanish)
-                    self._timers[vid] = self._timer(self._grace, lambda: vanish(vid))
+                    self._schedule_vanish(vid, self._grace)
                 return
         self._vanish(vid)
 
@@ -398,6 +414,31 @@ class Coordinator:
         return up is None or up < self._grace + LINK_SETTLE_PERIODS * \
             self._bus.reconnect_period_max_s
 
+    def _schedule_vanish(self, vid: str, delay_s: float) -> None:
+        """Under the lock: call :meth:`_vanish` for ``vid`` after ``delay_s``."""
+        vanish = self._guard(self._vanish)
+        self._timers[vid] = self._timer(delay_s, lambda: vanish(vid))
+
+    def _still_running(self, vid: str) -> bool:
+        """Under the lock: ``vid``'s token is gone but its process runs on, not for longer
+        than ``alive_timeout_s``: check again after the grace (at least 0.1 s)."""
+        if self._process_running is None or vid not in self._gone_at \
+                or self._book.exited(vid):
+            return False
+        pid = self._book.announced_pid(vid)
+        if pid is None or not self._process_running(pid):
+            return False
+        gone_s = self._clock() - self._gone_at[vid]
+        if gone_s >= self._alive_timeout_s:
+            log.warning("%s: liveliness token gone for %.1f s while its process %d runs: "
+                        "taken as hung", vid, gone_s, pid)
+            return False
+        if vid not in self._timers:
+            log.warning("%s: liveliness token gone but its process %d still runs (a lost "
+                        "lease?): not vanished; checking again", vid, pid)
+        self._schedule_vanish(vid, max(self._grace, 0.1))
+        return True
+
     def _vanish(self, vid: str) -> None:
         if self._grace > 0 and self._link_settling():
             with self._lock:  # ask again after another grace period
@@ -413,6 +454,9 @@ class Coordinator:
                 self._timers.pop(vid, None)
                 return
             self._timers.pop(vid, None)
+            if vid in self._alive or self._still_running(vid):
+                return  # its token is back, or its process still runs: not vanished
+            self._gone_at.pop(vid, None)
             decision = self._book.vanished(vid)
             if decision is not None:
                 log.warning("%s vanished after k=%s (t=%.6g s); telling %s", vid,
@@ -528,6 +572,10 @@ class CoordinatorConfig:
     lane_margin_s: float | None = None
     security: NodeSecurity | None = None  # a secure run's credentials (common/zenoh_security)
     plan_limits: PlanLimits | None = None  # the road's limits for plan_check (None: no params)
+    # the CAVs run on this host (signalfree run): a token gone while its process runs is not
+    # a vanishing (Coordinator's process_running); False across hosts or pid namespaces
+    local_processes: bool = False
+    alive_timeout_s: float = 30.0  # [s wall] token gone, process running: then taken as hung
 
     def __post_init__(self) -> None:
         if self.order not in ORDER_POLICIES:
@@ -544,7 +592,7 @@ class CoordinatorConfig:
             except (TypeError, ValueError) as exc:
                 raise ConfigError(f"roster must be a list of (vid, t) pairs: {exc}") from None
             object.__setattr__(self, "roster", roster)
-        for name in ("vanish_grace_s", "roster_tol_s"):
+        for name in ("vanish_grace_s", "roster_tol_s", "alive_timeout_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value) or value < 0:
@@ -591,7 +639,10 @@ def main(config: CoordinatorConfig, *, stop: threading.Event | None = None) -> i
                              order=config.order,
                              road=None if config.road is None else RoadParams(**config.road),
                              lane_margin_s=config.lane_margin_s,
-                             plan_limits=config.plan_limits) as coordinator:
+                             plan_limits=config.plan_limits,
+                             process_running=process_running if config.local_processes
+                             else None,
+                             alive_timeout_s=config.alive_timeout_s) as coordinator:
                 # a signal ends the wait at once; ``stop`` (a caller's thread) within 0.5 s
                 while not signals.wait(0.5) and not stop.is_set():
                     pass

@@ -285,6 +285,55 @@ def test_a_token_back_within_the_grace_cancels_the_vanishing(bus) -> None:
     coordinator.close()
 
 
+def test_a_token_gone_while_its_process_runs_is_not_a_vanishing(bus) -> None:
+    """A lost lease under load takes the token while the process lives on: the CAV is not
+    vanished until its process has ended (kill -9: as soon as the pid is gone), or until its
+    token has stayed away ``alive_timeout_s`` (a hung process)."""
+    timers = FakeTimers()
+    now = [0.0]
+    running = {}
+    coordinator, tap = start(bus, vanish_grace_s=0.5, timer=timers, clock=lambda: now[0],
+                             process_running=lambda pid: running.get(pid, False),
+                             alive_timeout_s=30.0)
+    a = Agent(bus, "a", "N", 0.0, pid=11).go()
+    b = Agent(bus, "b", "E", 1.0, pid=12).go()
+    c = Agent(bus, "c", "S", 2.0, pid=13).go()
+    running.update({11: True, 12: True, 13: True})
+    for agent in (a, b, c):
+        agent.plan(0)
+        agent.vanish()
+    assert timers.fire_due() == 3  # the grace has passed: every process still runs
+    assert tap.events("vanished") == []
+    assert coordinator.held()["gone_at"] == 3
+    running[11] = False  # a is killed: it vanishes at the next check
+    b_back = bus.liveliness_token(KEYS.alive("b"))  # b's session reconnected
+    now[0] = 10.0
+    timers.fire_due()
+    assert [e.vid for e in tap.events("vanished")] == ["a"]
+    now[0] = 31.0  # c's token has been gone for 31 s and its process still runs: hung
+    timers.fire_due()
+    assert [e.vid for e in tap.events("vanished")] == ["a", "c"]
+    assert timers.started == [] and coordinator.held()["gone_at"] == 0
+    b.plan(1)  # b never vanished: its plans are still relayed and recorded
+    assert coordinator.counters.dropped == {}
+    b_back.undeclare()
+    coordinator.close()
+
+
+def test_a_token_gone_after_the_exit_plan_is_no_news_whatever_the_process(bus) -> None:
+    timers = FakeTimers()
+    coordinator, tap = start(bus, vanish_grace_s=0.5, timer=timers,
+                             process_running=lambda pid: True)
+    a = Agent(bus, "a", "N", 0.0, pid=11).go()
+    a.plan(0)
+    a.plan(1, status="exit")
+    a.vanish()  # its process is still closing its session
+    assert timers.fire_due() == 1
+    assert timers.started == [] and tap.events("vanished") == []
+    assert coordinator.held()["gone_at"] == 0
+    coordinator.close()
+
+
 def test_close_cancels_a_pending_vanishing(bus) -> None:
     timers = FakeTimers()
     coordinator, tap = start(bus, vanish_grace_s=0.5, timer=timers)
