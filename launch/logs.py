@@ -62,7 +62,7 @@ from signalfree.common.messages import STATUS_EXIT, AssignMessage, EventMessage,
 from signalfree.common.params import Params, RoadParams
 from signalfree.common.scenario import Scenario
 from signalfree.common.vocabulary import EventName
-from signalfree.launch.analysis.assessment import Assessment, assess
+from signalfree.launch.analysis.assessment import Assessment, AssessmentBuilder, assess
 from signalfree.launch.analysis.prices import OCT_2022, PricePoint, price
 from signalfree.launch.analysis.run_metadata import load_run
 from signalfree.launch.analysis.trips import Trip
@@ -239,66 +239,150 @@ def _load_metadata(md: dict[str, dict[str, str]]) -> tuple[Scenario | None, Para
     return None, None, note
 
 
-def open_log(path: str | os.PathLike[str]) -> RunLog:
-    """Read the log at ``path``: a file, the first part of a split set or its folder (see
-    the module docstring for what it gives and raises)."""
-    path = Path(path)
+def _open_reader(path: Path) -> LogReader:
     if not path.exists() and not part_path(path, 1).exists():
         raise ConfigError(f"{path}: no such file")
     try:
-        reader = LogReader(path)
+        return LogReader(path)
     except LogError as exc:
         if type(exc) is LogError:  # an OSError underneath: unreadable, not "not a log"
             raise ConfigError(str(exc)) from exc
         raise
-    try:
-        reader.check_schema()  # a newer schema in the metadata: refused (exit 2)
-        scenario, params, note = _load_metadata(reader.metadata())
-        run = RunLog(reader.path, reader, {}, scenario, params, note)
-        seen: dict[str, set[int]] = {}
-        skipped: Counter = Counter()
-        for rec in reader.messages():
-            if run.start_ns is None:
-                run.start_ns = rec.log_time_ns
-            run.end_ns = rec.log_time_ns  # messages() is in log-time order
-            parsed = parse_key(rec.topic)
-            if parsed is not None and parsed.kind == "event":
-                ev, reason = decode_payload(rec.payload)
-                if isinstance(ev, EventMessage):
-                    run.events.append(ev)
-                else:
-                    run.undecodable_events += 1
-                    skipped[reason or SKIP_UNDECODABLE] += 1
-                continue
-            if parsed is not None and parsed.kind == "assign":
-                assign, _ = decode_payload(rec.payload)
-                if not isinstance(assign, AssignMessage):
-                    continue  # the plans still say their order
-                if assign.vid == parsed.vid:  # a replayed assignment repeats the first
-                    run.assigned_orders.setdefault(assign.vid, assign.order)
-                continue
-            vid = parsed.vid if parsed is not None and parsed.kind == "plan" else None
-            if vid is None:
-                continue
-            run.plan_topics.setdefault(vid, rec.topic)
-            msg, reason = decode_payload(rec.payload)
-            if not isinstance(msg, PlanMessage) or msg.vid != vid:
-                run.undecodable += 1  # undecodable, a newer schema, oversized, not its plan
+
+
+def _new_run(reader: LogReader) -> RunLog:
+    reader.check_schema()  # a newer schema in the metadata: refused (exit 2)
+    scenario, params, note = _load_metadata(reader.metadata())
+    return RunLog(reader.path, reader, {}, scenario, params, note)
+
+
+def _read(run: RunLog, add_plan, *, relays: bool = True) -> None:
+    """The one pass over a log's messages that every reader makes: events, assignments and
+    counts into ``run``; each plan that is kept (decodable, its own vid, a new k) to
+    ``add_plan(vid, msg)``, in log order. ``relays=False`` skips the relayed copies' topics
+    unread (they are never used; only ``start_ns``/``end_ns`` could see them)."""
+    seen: dict[str, set[int]] = {}
+    skipped: Counter = Counter()
+    reader = run.reader
+    topics = None
+    if not relays:
+        topics = [t for t in reader.topics()
+                  if (parsed := parse_key(t)) is None or parsed.kind != "relay"]
+    for rec in reader.messages(topics) if topics != [] else ():
+        if run.start_ns is None:
+            run.start_ns = rec.log_time_ns
+        run.end_ns = rec.log_time_ns  # messages() is in log-time order
+        parsed = parse_key(rec.topic)
+        if parsed is not None and parsed.kind == "event":
+            ev, reason = decode_payload(rec.payload)
+            if isinstance(ev, EventMessage):
+                run.events.append(ev)
+            else:
+                run.undecodable_events += 1
                 skipped[reason or SKIP_UNDECODABLE] += 1
-                continue
-            ks = seen.setdefault(vid, set())
-            if msg.k in ks:
-                run.duplicates += 1
-                continue
-            ks.add(msg.k)
-            run.plans.setdefault(vid, []).append(msg)
+            continue
+        if parsed is not None and parsed.kind == "assign":
+            assign, _ = decode_payload(rec.payload)
+            if not isinstance(assign, AssignMessage):
+                continue  # the plans still say their order
+            if assign.vid == parsed.vid:  # a replayed assignment repeats the first
+                run.assigned_orders.setdefault(assign.vid, assign.order)
+            continue
+        vid = parsed.vid if parsed is not None and parsed.kind == "plan" else None
+        if vid is None:
+            continue
+        run.plan_topics.setdefault(vid, rec.topic)
+        msg, reason = decode_payload(rec.payload)
+        if not isinstance(msg, PlanMessage) or msg.vid != vid:
+            run.undecodable += 1  # undecodable, a newer schema, oversized, not its plan
+            skipped[reason or SKIP_UNDECODABLE] += 1
+            continue
+        ks = seen.setdefault(vid, set())
+        if msg.k in ks:
+            run.duplicates += 1
+            continue
+        ks.add(msg.k)
+        add_plan(vid, msg)
+    run.skipped = dict(sorted(skipped.items()))
+
+
+def open_log(path: str | os.PathLike[str]) -> RunLog:
+    """Read the log at ``path``: a file, the first part of a split set or its folder (see
+    the module docstring for what it gives and raises)."""
+    reader = _open_reader(Path(path))
+    try:
+        run = _new_run(reader)
+        _read(run, lambda vid, msg: run.plans.setdefault(vid, []).append(msg))
         for plans in run.plans.values():
             plans.sort(key=lambda m: m.k)
-        run.skipped = dict(sorted(skipped.items()))
         return run
     except BaseException:
         reader.close()
         raise
+
+
+@dataclass(frozen=True)
+class AssessedLog:
+    """What :func:`assess_log` gives: the log's assessment without its plans."""
+
+    path: Path
+    scenario: Scenario | None
+    params: Params | None
+    metadata_note: str  # why scenario/params are missing; "" when both are there
+    truncated: bool
+    assessment: Assessment
+    dropped: dict[str, int]  # RunLog.dropped_counts()
+    events: tuple[EventMessage, ...]
+
+
+def assess_log(path: str | os.PathLike[str],
+               price_point: PricePoint | None = None) -> AssessedLog:
+    """``open_log(path).assessment(price_point)`` in memory that does not grow with the run:
+    a CAV's plans are held only until its exit plan is read (the log is in sim-time order),
+    then only its trip and findings (``AssessmentBuilder``); relayed copies are not read.
+    The same assessment and dropped counts as ``open_log`` (tested). A plan of a CAV after
+    its exit plan (only in a broken or forged log) has that CAV's plans read again at the
+    end, from its own topic, so the result stays the same."""
+    reader = _open_reader(Path(path))
+    try:
+        run = _new_run(reader)
+        builder = AssessmentBuilder(run.params or Params())
+        pending: dict[str, list[PlanMessage]] = {}
+        done: set[str] = set()
+        reopened: set[str] = set()
+
+        def add_plan(vid: str, msg: PlanMessage) -> None:
+            if vid in done:
+                reopened.add(vid)
+                return
+            plans = pending.setdefault(vid, [])
+            plans.append(msg)
+            if msg.status == STATUS_EXIT:
+                plans.sort(key=lambda m: m.k)
+                builder.add(vid, pending.pop(vid))
+                done.add(vid)
+
+        _read(run, add_plan, relays=False)
+        for vid, plans in pending.items():
+            plans.sort(key=lambda m: m.k)
+            builder.add(vid, plans)
+        if reopened:  # every plan of these CAVs again, from their own topics
+            again = _new_run(reader)
+            plans_again: dict[str, list[PlanMessage]] = {}
+            _read(again, lambda vid, msg: plans_again.setdefault(vid, []).append(msg)
+                  if vid in reopened else None, relays=False)
+            for vid in sorted(reopened):
+                builder.add(vid, sorted(plans_again.get(vid, []), key=lambda m: m.k))
+        point = price_point or price(OCT_2022)
+        assessment = builder.finish(scenario=run.scenario, price=point,
+                                    undecodable=run.undecodable,
+                                    duplicate_plans=run.duplicates,
+                                    assigned_orders=run.assigned_orders or None)
+        return AssessedLog(run.path, run.scenario, run.params, run.metadata_note,
+                           reader.truncated, assessment, run.dropped_counts(),
+                           tuple(run.events))
+    finally:
+        reader.close()
 
 
 def recorded_run_id(reader: LogReader) -> str:

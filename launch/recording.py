@@ -57,6 +57,7 @@ import struct
 import tempfile
 import threading
 import time
+import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,6 +70,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
+import zstandard
 
 from signalfree.common.bus import key_expr_regex
 from signalfree.common.errors import (
@@ -444,14 +446,14 @@ def _match_topics(patterns: Iterable[str] | str | None, known: Iterable[str]) ->
         return None
     if isinstance(patterns, str):
         patterns = [patterns]
-    known = list(known)
+    known = set(known)  # once: a run of hours has thousands of topics
     out: set[str] = set()
     for pattern in patterns:
         if "*" in pattern:
             rx = key_expr_regex(pattern)
             hits = {t for t in known if rx.match(t)}
         else:
-            hits = {pattern} & set(known)
+            hits = {pattern} & known
         if not hits:
             raise MissingTopicError(f"no topic matches {pattern!r} in the log")
         out |= hits
@@ -567,12 +569,50 @@ class LogFileReader:
         if self._reader is None:  # pragma: no cover - _open sets one of _scan and _reader
             raise LogError(f"{self.path}: reader not open")
         try:
-            for _, channel, msg in self._reader.iter_messages(
-                    topics=None if wanted is None else sorted(wanted), log_time_order=True):
-                yield RecordedMessage(channel.topic, bytes(msg.data), msg.publish_time,
-                                      msg.log_time, msg.sequence)
-        except (McapError, struct.error, ValueError) as exc:
+            yield from self._indexed(wanted)
+        except (McapError, struct.error, ValueError, zstandard.ZstdError) as exc:
             raise LogError(f"{self.path}: corrupt chunk: {exc}") from exc
+
+    def _indexed(self, wanted: set[str] | None) -> Iterator[RecordedMessage]:
+        """A complete file's messages through its chunk index, in the order of mcap's
+        ``SeekingReader.iter_messages(log_time_order=True)`` (log time, then chunk offset,
+        then position in the chunk), but each message record's channel is read before the
+        rest of it, so a topic not wanted costs almost nothing (3/4 of a run's messages are
+        relayed copies that most readers skip), and the merge compares plain tuples."""
+        summary = self._summary
+        channels = {cid: ch.topic for cid, ch in summary.channels.items()
+                    if wanted is None or ch.topic in wanted}
+        queue: list[tuple] = []  # (log time, chunk offset, index in chunk, ...)
+        for ci in summary.chunk_indexes:
+            if wanted is not None and ci.message_index_offsets \
+                    and not any(cid in channels for cid in ci.message_index_offsets):
+                continue  # nothing wanted in this chunk (by its message index)
+            queue.append((ci.message_start_time, ci.chunk_start_offset, -1, ci))
+        heapq.heapify(queue)
+        unpack_head, unpack_msg = struct.Struct("<BQ").unpack_from, \
+            struct.Struct("<HIQQ").unpack_from
+        while queue:
+            item = heapq.heappop(queue)
+            if item[2] >= 0:
+                yield RecordedMessage(item[3], item[4], item[5], item[0], item[6])
+                continue
+            ci = item[3]
+            offset = ci.chunk_start_offset
+            self._file.seek(offset + 1 + 8)
+            data = _chunk_data(Chunk.read(ReadDataStream(self._file)))
+            pos, end, index = 0, len(data), 0
+            while pos < end:
+                opcode, length = unpack_head(data, pos)
+                body, pos = pos + 9, pos + 9 + length
+                if pos > end:
+                    raise ValueError("a record runs past the end of its chunk")
+                if opcode == Opcode.MESSAGE:
+                    cid, sequence, log_time, publish_time = unpack_msg(data, body)
+                    topic = channels.get(cid)
+                    if topic is not None:
+                        heapq.heappush(queue, (log_time, offset, index, topic,
+                                               data[body + 22:pos], publish_time, sequence))
+                index += 1
 
     def schema_version(self) -> int | None:
         """The message schema the log was written with (None if not recorded)."""
@@ -592,6 +632,24 @@ class LogFileReader:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _chunk_data(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed and checked against its CRC (as mcap's readers)."""
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = bytes(chunk.data)
+    else:
+        raise ValueError(f"unknown chunk compression {chunk.compression!r}")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError(f"chunk CRC mismatch: {zlib.crc32(data):#x}, "
+                         f"recorded {chunk.uncompressed_crc:#x}")
+    return data
 
 
 # -- what every reader does with a payload ----------------------------------------------------

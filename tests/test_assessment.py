@@ -179,3 +179,30 @@ def test_open_log_to_pandas(small_log):
     assert one.k.tolist() == list(range(road.exit_step + 1))
     assert one.s_m.iloc[-1] == pytest.approx(road.control_zone_m + road.merging_zone_m)
     assert (one.status.iloc[-1]) == "exit"
+
+
+def _after_exit(topic, m):
+    # a forged plan of v01 at a new k after its exit plan, and a repeat of that exit plan
+    if m.vid == "v01" and m.status == "exit":
+        return [m.encode(), changed(m, k=m.k + 1, status="optimal", pred_t=[m.t, m.t + 1.0],
+                                    pred_E=[1e4, 1e4]), m.encode()]
+    return [m.encode()]
+
+
+@pytest.mark.parametrize("name", ["fresh", "truncated", *BROKEN, "after_exit"])
+def test_the_streamed_assessment_is_the_assessment(logs, name, tmp_path):
+    """``assess_log`` (the run's summary: one CAV's plans at a time) gives what
+    ``open_log(...).assessment()`` gives, on broken logs and on a plan after an exit too."""
+    from signalfree.launch.logs import assess_log
+
+    path = logs.get(name) or rewrite(logs["fresh"], tmp_path / "after_exit.mcap", _after_exit)
+    streamed = assess_log(path, price(OCT_2022))
+    with open_log(path) as log:
+        whole = log.assessment(price(OCT_2022))
+        assert streamed.dropped == log.dropped_counts()
+        assert streamed.truncated == log.truncated
+    assert streamed.assessment.to_dict() == whole.to_dict()
+    assert list(streamed.assessment.trips) == list(whole.trips)
+    if name == "after_exit":  # the plan after the exit plan was read again, not lost
+        assert whole.trips["v01"].k[-1] == Params().road.exit_step + 1
+        assert streamed.assessment.trips["v01"].k[-1] == whole.trips["v01"].k[-1]

@@ -76,7 +76,7 @@ from signalfree.launch.analysis.cost import (
 from signalfree.launch.analysis.objective import TripObjective, trip_objective
 from signalfree.launch.analysis.prices import PricePoint
 from signalfree.launch.analysis.safety import Finding, Verdict, check
-from signalfree.launch.analysis.trips import Trip, trips_from_plans
+from signalfree.launch.analysis.trips import Trip, trip_from_plans
 from signalfree.launch.jsonsafe import json_safe
 
 FALLBACK_STATUSES = (PlanStatus.FALLBACK_TAIL, PlanStatus.FALLBACK_BRAKE)
@@ -257,40 +257,123 @@ def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
     (a log reader's), reported as warnings. Raises :class:`ConfigError` only for a ``price``
     that cannot price the fleet's vehicle types (bad input, not a broken log).
     """
-    road = params.road
-    tol = params.tolerances
-    trips = trips_from_plans(plans_by_vid)
-    trips = dict(sorted(trips.items(), key=lambda kv: (kv[1].order, kv[0])))
-    duplicate_plans += sum(t.duplicate_steps for t in trips.values())
+    builder = AssessmentBuilder(params)
+    for vid, plans in plans_by_vid.items():
+        builder.add(vid, plans)
+    return builder.finish(scenario=scenario, price=price, cost_model=cost_model,
+                          undecodable=undecodable, duplicate_plans=duplicate_plans,
+                          assigned_orders=assigned_orders)
 
-    extra_v: list[Finding] = []
-    extra_w: list[Finding] = []
-    trajectories = []
-    for trip in trips.values():
-        try:
-            trajectory = trip.trajectory()
-            assigned = None if assigned_orders is None else assigned_orders.get(trip.vid)
-            if assigned is not None and assigned != trajectory.order:
-                extra_v.append(Finding(
-                    "order_mismatch", trip.vid, None, None, None, math.nan,
-                    f"{trip.vid}: its plans carry order {trajectory.order}, the coordinator "
-                    f"assigned {assigned}"))
-            trajectories.append(trajectory)
-        except ValueError as exc:
-            extra_v.append(Finding("unchecked", trip.vid, None, None, None, math.nan,
-                                   f"{trip.vid}: its record cannot be checked ({exc})"))
-    soc_bounds = {"shev": (params.shev.soc_min, params.shev.soc_max),
-                  "bev": (params.bev.soc_min, params.bev.soc_max)}
-    safety = check(trajectories, road, time_tol_s=tol.time_s, speed_tol_mps=tol.speed_mps,
-                   exit_rel_tol=tol.exit_speed_rel, dt_rel_tol=tol.step_time_rel,
-                   soc_bounds=soc_bounds, soc_tol=tol.soc) if trajectories else Verdict()
-    extra_w += _plan_findings(
-        {v: sorted({m.k: m for m in reversed(list(p))}.values(), key=lambda m: m.k)
-         for v, p in plans_by_vid.items() if v in trips}, params, road.ds_m)
 
+class AssessmentBuilder:
+    """:func:`assess` one CAV at a time, so a reader need not hold every plan of a long run:
+    :meth:`add` each CAV's plans once they are all known (its trip and its plan findings are
+    kept, the plans are not), then :meth:`finish`. The same Assessment as :func:`assess`,
+    which is this builder over every CAV at once.
+
+    Use::
+
+        builder = AssessmentBuilder(params)
+        builder.add("v01", plans_of_v01)       # again for the same vid: replaces it
+        a = builder.finish(scenario=scenario, price=price("2022-10"))
+    """
+
+    def __init__(self, params: Params) -> None:
+        self.params = params
+        self._trips: dict[str, Trip] = {}
+        self._findings: dict[str, list[Finding]] = {}  # vid -> its plan findings
+
+    def add(self, vid: str, plans: Sequence[PlanMessage]) -> None:
+        """Every plan of ``vid`` (any order; repeated steps: the first kept)."""
+        self._trips.pop(vid, None)
+        self._findings.pop(vid, None)
+        trip = trip_from_plans(vid, plans)
+        if trip is None:
+            return
+        self._trips[vid] = trip
+        firsts = sorted({m.k: m for m in reversed(list(plans))}.values(), key=lambda m: m.k)
+        self._findings[vid] = _plan_findings({vid: firsts}, self.params, self.params.road.ds_m)
+
+    def finish(self, *, scenario: Scenario | None = None, price: PricePoint | None = None,
+               cost_model: CostModel | None = None, undecodable: int = 0,
+               duplicate_plans: int = 0,
+               assigned_orders: Mapping[str, int] | None = None) -> Assessment:
+        """The assessment of the CAVs added (arguments as :func:`assess`'s)."""
+        params = self.params
+        road = params.road
+        tol = params.tolerances
+        trips = dict(sorted(self._trips.items(), key=lambda kv: (kv[1].order, kv[0])))
+        duplicate_plans += sum(t.duplicate_steps for t in trips.values())
+
+        extra_v: list[Finding] = []
+        extra_w: list[Finding] = []
+        trajectories = []
+        for trip in trips.values():
+            try:
+                trajectory = trip.trajectory()
+                assigned = None if assigned_orders is None else assigned_orders.get(trip.vid)
+                if assigned is not None and assigned != trajectory.order:
+                    extra_v.append(Finding(
+                        "order_mismatch", trip.vid, None, None, None, math.nan,
+                        f"{trip.vid}: its plans carry order {trajectory.order}, the "
+                        f"coordinator assigned {assigned}"))
+                trajectories.append(trajectory)
+            except ValueError as exc:
+                extra_v.append(Finding("unchecked", trip.vid, None, None, None, math.nan,
+                                       f"{trip.vid}: its record cannot be checked ({exc})"))
+        soc_bounds = {"shev": (params.shev.soc_min, params.shev.soc_max),
+                      "bev": (params.bev.soc_min, params.bev.soc_max)}
+        safety = check(trajectories, road, time_tol_s=tol.time_s, speed_tol_mps=tol.speed_mps,
+                       exit_rel_tol=tol.exit_speed_rel, dt_rel_tol=tol.step_time_rel,
+                       soc_bounds=soc_bounds, soc_tol=tol.soc) if trajectories else Verdict()
+        for findings in self._findings.values():
+            extra_w += findings
+        _finish_findings(extra_w, trips, scenario, undecodable, duplicate_plans)
+        specs = {} if scenario is None else {v.vid: v for v in scenario.vehicles}
+        missing = tuple(v for v in specs if v not in trips)
+
+        travel: dict[str, TravelTime] = {}
+        for vid, trip in trips.items():
+            spec = specs.get(vid)
+            tt = _travel_time(trip, None if spec is None else spec.arrival_s, road.exit_step)
+            if tt is not None:
+                travel[vid] = tt
+        incomplete = tuple(v for v in trips if v not in travel)
+        objectives: dict[str, TripObjective] = {}
+        for vid, tt in travel.items():
+            try:
+                objectives[vid] = trip_objective(trips[vid], tt.arrival_s, params)
+            except ValueError:  # a record that cannot be costed (non-finite): no objective
+                pass
+
+        costs: dict[str, TripCost] = {}
+        if price is not None:
+            model = cost_model or CostModel()
+            _check_price(price, {t.vtype for t in trips.values()})
+            pack_j = shev_energy_per_soc_j(params.shev)
+            for vid, trip in trips.items():
+                soc0 = None if trip.soc is None else float(trip.soc[0])
+                soc1 = None if trip.soc is None else float(trip.soc[-1])
+                try:
+                    costs[vid] = trip_cost(trip.vtype, trip.fuel_g, trip.elec_J, soc0, soc1,
+                                           price, model, shev_battery_energy_per_soc_j=pack_j)
+                except ConfigError as exc:
+                    extra_w.append(Finding("cost", vid, None, None, None, math.nan,
+                                           f"{vid}: its trip cannot be priced ({exc})"))
+
+        verdict = _merge(safety, extra_v, extra_w, len(trips), trips)
+        return Assessment(params=params, scenario=scenario, trips=trips, verdict=verdict,
+                          travel=travel, incomplete=incomplete, missing=missing, price=price,
+                          costs=costs, objectives=objectives)
+
+
+def _finish_findings(extra_w: list[Finding], trips: Mapping[str, Trip],
+                     scenario: Scenario | None, undecodable: int,
+                     duplicate_plans: int) -> None:
+    """The warnings about the record as a whole, appended to ``extra_w``: no_plans,
+    not_in_scenario, undecodable, duplicate_plans."""
     specs = {} if scenario is None else {v.vid: v for v in scenario.vehicles}
-    missing = tuple(v for v in specs if v not in trips)
-    for vid in missing:
+    for vid in (v for v in specs if v not in trips):
         extra_w.append(Finding("no_plans", vid, None, None, None, math.nan,
                                f"{vid} is in the scenario but has no plan"))
     if scenario is not None:
@@ -307,40 +390,6 @@ def assess(plans_by_vid: Mapping[str, Sequence[PlanMessage]], params: Params, *,
                                -float(duplicate_plans),
                                f"{duplicate_plans} plan message(s) repeated a step already "
                                "recorded; the first of each was kept"))
-
-    travel: dict[str, TravelTime] = {}
-    for vid, trip in trips.items():
-        spec = specs.get(vid)
-        tt = _travel_time(trip, None if spec is None else spec.arrival_s, road.exit_step)
-        if tt is not None:
-            travel[vid] = tt
-    incomplete = tuple(v for v in trips if v not in travel)
-    objectives: dict[str, TripObjective] = {}
-    for vid, tt in travel.items():
-        try:
-            objectives[vid] = trip_objective(trips[vid], tt.arrival_s, params)
-        except ValueError:  # a record that cannot be costed (non-finite): no objective
-            pass
-
-    costs: dict[str, TripCost] = {}
-    if price is not None:
-        model = cost_model or CostModel()
-        _check_price(price, {t.vtype for t in trips.values()})
-        pack_j = shev_energy_per_soc_j(params.shev)
-        for vid, trip in trips.items():
-            soc0 = None if trip.soc is None else float(trip.soc[0])
-            soc1 = None if trip.soc is None else float(trip.soc[-1])
-            try:
-                costs[vid] = trip_cost(trip.vtype, trip.fuel_g, trip.elec_J, soc0, soc1, price,
-                                       model, shev_battery_energy_per_soc_j=pack_j)
-            except ConfigError as exc:
-                extra_w.append(Finding("cost", vid, None, None, None, math.nan,
-                                       f"{vid}: its trip cannot be priced ({exc})"))
-
-    verdict = _merge(safety, extra_v, extra_w, len(trips), trips)
-    return Assessment(params=params, scenario=scenario, trips=trips, verdict=verdict,
-                      travel=travel, incomplete=incomplete, missing=missing, price=price,
-                      costs=costs, objectives=objectives)
 
 
 def _check_price(price: PricePoint, vtypes: set[str]) -> None:
