@@ -72,6 +72,24 @@ def pss_kb(pid: int) -> int:
     return 0
 
 
+def thread_cpu_s(pid: int) -> dict[int, tuple[str, float]]:
+    """{tid: (thread name, utime + stime [s])} of every thread of ``pid`` now."""
+    out = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except (FileNotFoundError, ProcessLookupError):
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as fh:
+                head, rest = fh.read().rsplit(")", 1)
+            fields = rest.split()
+            out[int(tid)] = (head.split("(", 1)[1], (int(fields[11]) + int(fields[12])) / TICKS)
+        except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
+            continue
+    return out
+
+
 def cpu_s(pid: int) -> float:
     """utime + stime of ``pid`` [s] (0 if gone)."""
     try:
@@ -90,6 +108,9 @@ class Sampler:
     samples: list[tuple[float, float | None, int, int]] = field(default_factory=list)
     supervisor: object = None  # set by the run's observer
     stop: threading.Event = field(default_factory=threading.Event)
+    # the launcher's threads: {tid: (name, CPU [s])}, latest seen (the router's Zenoh threads
+    # and the launcher's Python threads; a thread's CPU is lost only after its last sample)
+    threads: dict[int, tuple[str, float]] = field(default_factory=dict)
 
     def observe(self, supervisor) -> None:
         self.supervisor = supervisor
@@ -103,7 +124,20 @@ class Sampler:
             sim_t = sup.frontier_s() if sup is not None else None
             live = sup.live if sup is not None else 0
             self.samples.append((time.monotonic() - t0, sim_t, total, live))
+            self.threads.update(thread_cpu_s(self.root))
             self.stop.wait(PSS_SAMPLE_S)
+        self.threads.update(thread_cpu_s(self.root))
+
+    def launcher_threads_s(self) -> dict[str, float]:
+        """The launcher's CPU by thread group [s]: ``python`` (threads named like the
+        process: its main thread and Python threads) and every other thread name with digits
+        dropped (Zenoh's runtime threads: the router's, and the launcher's client session's)."""
+        main_name = self.threads.get(self.root, ("python", 0.0))[0]
+        groups: dict[str, float] = {}
+        for name, cpu in self.threads.values():
+            group = "python" if name == main_name else name.rstrip("0123456789-_") or name
+            groups[group] = groups.get(group, 0.0) + cpu
+        return dict(sorted(groups.items(), key=lambda kv: -kv[1]))
 
 
 def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate: float,
@@ -126,7 +160,7 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         cpu0 = time.process_time()
         t0 = time.perf_counter()
         thread.start()
-        summary, code = run_main(RunConfig(sc, params, out, f"scale{label}"[:30],
+        summary, code = run_main(RunConfig(sc, params, out, f"scale{label}".replace("@", "-")[:30],
                                            progress=False, overwrite=True,
                                            timeout_s=3 * 3600.0, observer=sampler.observe))
         wall = time.perf_counter() - t0
@@ -140,6 +174,11 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         log_bytes = out.stat().st_size
         del os.environ[CPU_REPORT_ENV]
     cpu_nodes = sum(r["cpu_s"] for r in node_reports)
+    cpu_roles = {"agents": 0.0, "coordinator": 0.0, "recorder": 0.0}
+    for r in node_reports:
+        role = r["name"] if r["name"] in ("coordinator", "recorder") else "agents"
+        cpu_roles[role] += r["cpu_s"]
+    stats = summary.get("_stats") or {}
     cpu_total = cpu_nodes + cpu_launcher + cpu_forkserver
     steps = n * (params.road.exit_step + 1)
     pss = [s[2] for s in sampler.samples] or [0]
@@ -149,6 +188,11 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         "violations": len(summary["safety"].get("violations", [])),
         "wall_s": wall, "cpu_s": cpu_total, "cpu_nodes_s": cpu_nodes,
         "cpu_launcher_s": cpu_launcher, "cpu_forkserver_s": cpu_forkserver,
+        "cpu_agents_s": cpu_roles["agents"], "cpu_coordinator_s": cpu_roles["coordinator"],
+        "cpu_recorder_s": cpu_roles["recorder"],
+        "cpu_summary_s": stats.get("summary_cpu_s"), "wall_summary_s": stats.get("summary_wall_s"),
+        "cpu_launcher_threads_s": sampler.launcher_threads_s(),
+        "load_avg": os.getloadavg(),
         "cpu_ms_per_cav_step": 1e3 * cpu_total / steps, "cav_steps": steps,
         "pss_peak_mb": max(pss) / 1024, "pss_final_mb": pss[-1] / 1024,
         "log_mb": log_bytes / 1e6, "live_agents_peak": agents.get("live_peak"),
@@ -191,17 +235,41 @@ def print_table(results: list[dict]) -> None:
               f"{r['exit_code']:>4} {r['violations']:>4}")
 
 
-def _run_in_child(case: str, args: argparse.Namespace) -> dict:
-    """One case in a fresh interpreter: its own fork server, nothing left from another case."""
+def print_breakdown(results: list[dict]) -> None:
+    """CPU per CAV-step by process [ms]: agents, coordinator, recorder, launcher (of which
+    its Python threads, the end-of-run summary, and the router's and its session's Zenoh
+    threads), fork server; and the machine's load average when the case ended."""
+    head = (f"{'case':>8} {'agents':>7} {'coord':>6} {'rec':>6} {'launch':>7} {'(py':>6} "
+            f"{'summ':>6} {'zenoh)':>7} {'fork':>6}  {'load 1/5/15 min':>16}")
+    print(head)
+    print("-" * len(head))
+    for r in results:
+        per = 1e3 / r["cav_steps"]
+        threads = r.get("cpu_launcher_threads_s") or {}
+        py = threads.get("python", 0.0)
+        zen = sum(v for k, v in threads.items() if k != "python")
+        load = "/".join(f"{x:.1f}" for x in r.get("load_avg") or ())
+        print(f"{r['case']:>8} {r['cpu_agents_s'] * per:>7.2f} "
+              f"{r['cpu_coordinator_s'] * per:>6.2f} {r['cpu_recorder_s'] * per:>6.2f} "
+              f"{r['cpu_launcher_s'] * per:>7.2f} {py * per:>6.2f} "
+              f"{(r.get('cpu_summary_s') or 0.0) * per:>6.2f} {zen * per:>7.2f} "
+              f"{r['cpu_forkserver_s'] * per:>6.2f}  {load:>16}")
+
+
+def _run_in_child(case: str, args: argparse.Namespace, python: str | None = None) -> dict:
+    """One case in a fresh interpreter: its own fork server, nothing left from another case.
+    ``python``: another interpreter (a baseline's venv, with its own signalfree installed)."""
     import subprocess
     import sys
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "result.json"
-        argv = [sys.executable, __file__, "--one", case, "--rate", str(args.rate),
+        argv = [python or sys.executable, __file__, "--one", case, "--rate", str(args.rate),
                 "--seed", str(args.seed), "--json", str(out)]
         if args.keep_logs:
             argv += ["--keep-logs", str(args.keep_logs)]
+        if python:
+            argv += ["--label", f"{case}@base"]
         subprocess.run(argv, check=True)
         return json.loads(out.read_text())
 
@@ -216,13 +284,18 @@ def main() -> None:
                     help="the flat-memory check for every case, not only the long ones")
     ap.add_argument("--json", type=Path, help="also write every result (and PSS samples)")
     ap.add_argument("--keep-logs", type=Path, help="keep the logs in this folder")
+    ap.add_argument("--baseline-python", metavar="PYTHON",
+                    help="also run every case, just before, with this interpreter (a venv "
+                         "with another signalfree installed, e.g. main's): a baseline "
+                         "measured in the same run, labelled CASE@base")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one case, JSON to --json
+    ap.add_argument("--label", help=argparse.SUPPRESS)  # internal: the case's label
     args = ap.parse_args()
     if args.one:
         case = args.one
         duration = float(case[:-1]) if case.endswith("s") else None
         vehicles = None if duration is not None else int(case)
-        result = run_case(case, vehicles=vehicles, duration_s=duration, rate=args.rate,
+        result = run_case(args.label or case, vehicles=vehicles, duration_s=duration, rate=args.rate,
                           seed=args.seed, keep=args.keep_logs)
         args.json.write_text(json.dumps(result))
         return
@@ -230,13 +303,16 @@ def main() -> None:
     for case in args.cases.split(","):
         case = case.strip()
         duration = float(case[:-1]) if case.endswith("s") else None
-        result = _run_in_child(case, args)
-        if duration is not None and (duration >= 3600 or args.windows) or args.windows:
-            result["flat_memory"] = flat_memory(result)
-        results.append(result)
-        print_table([result])
+        for python in ([args.baseline_python] if args.baseline_python else []) + [None]:
+            result = _run_in_child(case, args, python)
+            if duration is not None and (duration >= 3600 or args.windows) or args.windows:
+                result["flat_memory"] = flat_memory(result)
+            results.append(result)
+            print_table([result])
     print()
     print_table(results)
+    print()
+    print_breakdown(results)
     for r in results:
         if "flat_memory" in r:
             f = r["flat_memory"]

@@ -154,21 +154,9 @@ class RunLog:
         ``vanished`` event for it (a CAV of the scenario with no plan at all: its whole
         trip). Lost messages of a topic after its last logged one, other than plans, are
         not seen (``docs/logs.md``, *Completeness*)."""
-        out = dict(self.reader.sequence_gaps())
-        vanished = {e.vid for e in self.events if e.event == EventName.VANISHED}
-        last_k = self.road.exit_step
-        keys = None
-        for vid, plans in self.plans.items():
-            if vid in vanished or not plans or plans[-1].status == STATUS_EXIT:
-                continue
-            topic = self.plan_topics[vid]
-            out[topic] = out.get(topic, 0) + max(1, last_k - plans[-1].k)
-        for v in () if self.scenario is None else self.scenario.vehicles:
-            if v.vid not in self.plans and v.vid not in vanished:
-                if keys is None:
-                    keys = RunKeys(recorded_run_id(self.reader))
-                out[keys.plan(v.vid)] = last_k + 1
-        return dict(sorted(out.items()))
+        last = {vid: (plans[-1].k, plans[-1].status) for vid, plans in self.plans.items()
+                if plans}
+        return _lacks(self, last)
 
     def dropped_counts(self) -> dict[str, int]:
         """Messages the nodes dropped, by reason (their ``dropped`` events), plus the log's
@@ -237,6 +225,25 @@ def _load_metadata(md: dict[str, dict[str, str]]) -> tuple[Scenario | None, Para
     if missing:
         note = f"the log has no {' and '.join(repr(n) for n in missing)} metadata"
     return None, None, note
+
+
+def _lacks(run: RunLog, last: dict[str, tuple[int, str]]) -> dict[str, int]:
+    """``RunLog.lacks`` from ``last``: {vid: (k, status) of its plan of the highest k}."""
+    out = dict(run.reader.sequence_gaps())
+    vanished = {e.vid for e in run.events if e.event == EventName.VANISHED}
+    last_k = run.road.exit_step
+    keys = None
+    for vid, (k, status) in last.items():
+        if vid in vanished or status == STATUS_EXIT:
+            continue
+        topic = run.plan_topics[vid]
+        out[topic] = out.get(topic, 0) + max(1, last_k - k)
+    for v in () if run.scenario is None else run.scenario.vehicles:
+        if v.vid not in last and v.vid not in vanished:
+            if keys is None:
+                keys = RunKeys(recorded_run_id(run.reader))
+            out[keys.plan(v.vid)] = last_k + 1
+    return dict(sorted(out.items()))
 
 
 def _open_reader(path: Path) -> LogReader:
@@ -333,6 +340,8 @@ class AssessedLog:
     assessment: Assessment
     dropped: dict[str, int]  # RunLog.dropped_counts()
     events: tuple[EventMessage, ...]
+    lacks: dict[str, int]  # RunLog.lacks()
+    parts: int  # parts of the split set read (1: one file)
 
 
 def assess_log(path: str | os.PathLike[str],
@@ -350,8 +359,11 @@ def assess_log(path: str | os.PathLike[str],
         pending: dict[str, list[PlanMessage]] = {}
         done: set[str] = set()
         reopened: set[str] = set()
+        last: dict[str, tuple[int, str]] = {}  # vid -> (k, status) of its highest k
 
         def add_plan(vid: str, msg: PlanMessage) -> None:
+            if vid not in last or msg.k > last[vid][0]:
+                last[vid] = (msg.k, msg.status)
             if vid in done:
                 reopened.add(vid)
                 return
@@ -380,7 +392,7 @@ def assess_log(path: str | os.PathLike[str],
                                     assigned_orders=run.assigned_orders or None)
         return AssessedLog(run.path, run.scenario, run.params, run.metadata_note,
                            reader.truncated, assessment, run.dropped_counts(),
-                           tuple(run.events))
+                           tuple(run.events), _lacks(run, last), len(run.parts))
     finally:
         reader.close()
 

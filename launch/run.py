@@ -289,8 +289,27 @@ def _exit(name: str, code: int) -> None:
     folder = os.environ.get(CPU_REPORT_ENV)
     if folder:
         Path(folder, f"{name}.json").write_text(json.dumps(
-            {"name": name, "cpu_s": time.process_time(), "pid": os.getpid()}))
+            {"name": name, "cpu_s": time.process_time(), "pid": os.getpid(),
+             "threads": _thread_cpu_s()}))
     sys.exit(code)
+
+
+def _thread_cpu_s() -> dict[str, float]:
+    """This process's CPU time by thread name, digits dropped [s] (benchmarks): the main
+    thread is ``main``, Zenoh's runtime threads have their own names."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as fh:
+                head, rest = fh.read().rsplit(")", 1)
+        except OSError:
+            continue
+        fields = rest.split()
+        name = "main" if int(tid) == os.getpid() else \
+            head.split("(", 1)[1].rstrip("0123456789-_") or "?"
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / ticks
+    return out
 
 
 def _agent_target(cfg) -> None:
@@ -470,7 +489,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                           road=params.to_dict()["road"],
                                           lane_margin_s=entry_lane_margin_s(sc, params),
                                           security=security(COORDINATOR),
-                                          plan_limits=PlanLimits.of(params))
+                                          plan_limits=PlanLimits.of(params),
+                                          local_processes=True)
             _start_coordinator(ctx, procs, coord_cfg, watch, keys)
             # real time: sim time 0 a little after now, so the first agents are up by then
             epoch = time.time() + START_MARGIN_WALL_S if config.realtime else 0.0
@@ -555,7 +575,10 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 live[1].join(5.0)
     stats["wall_s"] = time.perf_counter() - t_launch
     stats["relay_latency_s"] = watch.relay_latency_s
+    cpu0, wall0 = time.process_time(), time.perf_counter()
     summary = summarise_log(config.out, price(config.price_period))
+    stats["summary_cpu_s"] = time.process_time() - cpu0  # benchmarks/scaling.py
+    stats["summary_wall_s"] = time.perf_counter() - wall0
     summary["order"] = config.order  # the crossing-order policy (also in the log's params)
     summary["entry_rule"] = config.scenario.entry_rule
     summary["run"] = {"run_id": config.run_id, "mode": mode, "log": str(config.out),
@@ -648,18 +671,18 @@ def _in_thread(fn) -> threading.Thread:
 
 
 def summarise_log(path: Path, price_point) -> dict:
-    """The run summary from the log alone (``launch/logs.open_log``): its assessment (the
-    same verdict ``audit`` gives) and the dropped-message counts of its events."""
+    """The run summary from the log alone: its assessment (the same verdict ``audit`` gives,
+    ``launch/logs.assess_log``, which holds only the CAVs whose plans are still being read,
+    so an hour's log is judged in flat memory) and the dropped-message counts of its events."""
     from signalfree.common.errors import LogError
     from signalfree.launch.analysis.summary import summarise
-    from signalfree.launch.logs import open_log
+    from signalfree.launch.logs import assess_log
 
-    with open_log(path) as run:
-        if run.scenario is None or run.params is None:
-            raise LogError(f"{path}: {run.metadata_note}")
-        return summarise(run.assessment(price_point), dropped=run.dropped_counts(),
-                         log_truncated=run.truncated, log_lacks=run.lacks(),
-                         log_parts=len(run.parts))
+    run = assess_log(path, price_point)
+    if run.scenario is None or run.params is None:
+        raise LogError(f"{path}: {run.metadata_note}")
+    return summarise(run.assessment, dropped=run.dropped, log_truncated=run.truncated,
+                     log_lacks=run.lacks, log_parts=run.parts)
 
 
 def _kill_recorder_once_logged(watch: _Watch, recorder, path: Path, n_cavs: int, n_plans: int,

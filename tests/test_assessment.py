@@ -201,6 +201,7 @@ def test_the_streamed_assessment_is_the_assessment(logs, name, tmp_path):
         whole = log.assessment(price(OCT_2022))
         assert streamed.dropped == log.dropped_counts()
         assert streamed.truncated == log.truncated
+        assert streamed.lacks == log.lacks() and streamed.parts == len(log.parts)
     assert streamed.assessment.to_dict() == whole.to_dict()
     assert list(streamed.assessment.trips) == list(whole.trips)
     if name == "after_exit":  # the plan after the exit plan was read again, not lost
