@@ -115,6 +115,8 @@ class Sampler:
     def observe(self, supervisor) -> None:
         self.supervisor = supervisor
 
+    own_cpu_s: float = 0.0  # this sampler thread's CPU (/proc reads): not the run's
+
     def run(self) -> None:
         t0 = time.monotonic()
         while not self.stop.is_set():
@@ -125,8 +127,10 @@ class Sampler:
             live = sup.live if sup is not None else 0
             self.samples.append((time.monotonic() - t0, sim_t, total, live))
             self.threads.update(thread_cpu_s(self.root))
+            self.own_cpu_s = time.thread_time()
             self.stop.wait(PSS_SAMPLE_S)
         self.threads.update(thread_cpu_s(self.root))
+        self.own_cpu_s = time.thread_time()
 
     def launcher_threads_s(self) -> dict[str, float]:
         """The launcher's CPU by thread group [s]: ``python`` (threads named like the
@@ -137,6 +141,7 @@ class Sampler:
         for name, cpu in self.threads.values():
             group = "python" if name == main_name else name.rstrip("0123456789-_") or name
             groups[group] = groups.get(group, 0.0) + cpu
+        groups["python"] = groups.get("python", 0.0) - self.own_cpu_s  # not the sampler's
         return dict(sorted(groups.items(), key=lambda kv: -kv[1]))
 
 
@@ -166,7 +171,8 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         wall = time.perf_counter() - t0
         sampler.stop.set()
         thread.join()
-        cpu_launcher = time.process_time() - cpu0
+        # the launcher's CPU without this benchmark's sampler thread (its /proc reads)
+        cpu_launcher = time.process_time() - cpu0 - sampler.own_cpu_s
         # the fork server (a child of this process that outlives the run)
         others = [p for p in run_processes(os.getpid())[1:] if p not in forkserver_before]
         cpu_forkserver = sum(cpu_s(p) for p in others)
@@ -192,7 +198,7 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         "cpu_recorder_s": cpu_roles["recorder"],
         "cpu_summary_s": stats.get("summary_cpu_s"), "wall_summary_s": stats.get("summary_wall_s"),
         "cpu_launcher_threads_s": sampler.launcher_threads_s(),
-        "load_avg": os.getloadavg(),
+        "load_avg": os.getloadavg(), "cpu_sampler_s": sampler.own_cpu_s,
         "cpu_ms_per_cav_step": 1e3 * cpu_total / steps, "cav_steps": steps,
         "pss_peak_mb": max(pss) / 1024, "pss_final_mb": pss[-1] / 1024,
         "log_mb": log_bytes / 1e6, "live_agents_peak": agents.get("live_peak"),

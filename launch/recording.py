@@ -69,7 +69,7 @@ from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 import zstandard
 
 from signalfree.common.bus import key_expr_regex
@@ -99,6 +99,7 @@ SKIP_OVERSIZED = "oversized"
 DEFAULT_CHUNK_SIZE = 1024 * 1024  # [bytes] uncompressed; the flush interval usually ends a chunk
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
+LOG_INDEXES = IndexType.CHUNK | IndexType.METADATA | IndexType.ATTACHMENT  # no MESSAGE
 _FOOTER_LEN = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
 _MAX_TIME_NS = 2**64 - 1
 
@@ -216,8 +217,12 @@ class LogWriter:
         except OSError as exc:
             raise LogError(f"cannot write {self.path}: {exc}") from exc
         try:
+            # No message index records: 16 bytes a message, stored uncompressed beside each
+            # chunk (8 % of a run's log); the readers here do not need them, and MCAP readers
+            # (mcap's, Foxglove) read a chunk without them.
             self._writer = Writer(self._file, chunk_size=chunk_size,
-                                  compression=COMPRESSIONS[compression])
+                                  compression=COMPRESSIONS[compression],
+                                  index_types=LOG_INDEXES)
             self._writer.start(profile="", library=f"signalfree {__version__}")
             self._file.flush()
             if stamp:
