@@ -19,6 +19,10 @@ Use::
         a.ok, a.verdict.violations, a.mean_travel_time_s, a.travel["v03"].entry_delay_s
         df = log.to_pandas()            # one row per CAV and step (needs pandas)
 
+For a long run, ``assess_log(path, price)`` gives the same assessment and dropped counts in
+memory that does not grow with the run (``AssessedLog``; ``signalfree run``'s summary): a
+CAV's plans are held only until its exit plan is read.
+
 More: ``log.truncated`` (no valid footer: only the complete chunks were read),
 ``log.reader`` (the open ``launch/recording.LogReader``: ``messages()``, ``topics()``),
 ``log.road`` (params.road, or the defaults), ``log.undecodable`` / ``log.duplicates``

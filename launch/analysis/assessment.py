@@ -24,6 +24,8 @@ Use::
     a.to_dict()                      # JSON-able
 
 From a log, ``open_log(path).assessment(price)`` does the same (``launch/logs.py``).
+:class:`AssessmentBuilder` is :func:`assess` one CAV at a time, for a reader that does not
+keep every plan (``logs.assess_log``).
 
 **Travel time** is defined here, once, for every command and the study: the time a CAV
 leaves the merging zone (s = L+S) minus the time it arrived at the control zone's entry
