@@ -69,6 +69,7 @@ from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import breakup_chunk
+from mcap import writer as mcap_writer
 from mcap.writer import CompressionType, IndexType, Writer
 import zstandard
 
@@ -99,6 +100,31 @@ SKIP_OVERSIZED = "oversized"
 DEFAULT_CHUNK_SIZE = 1024 * 1024  # [bytes] uncompressed; the flush interval usually ends a chunk
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
+ZSTD_LEVEL = 9  # chunks: 6 % smaller than zstd's default 3, at ~4 ms a 400 kB chunk
+
+
+class _ZstdAtLevel:
+    """What mcap's Writer calls to compress a chunk (``zstandard.compress(data)``, which takes
+    zstd's default level 3; the Writer has no level option), at :data:`ZSTD_LEVEL`. Installed
+    as ``mcap.writer.zstandard`` when this module is imported, so it applies to every mcap
+    Writer of the process (any level is read the same way)."""
+
+    def __init__(self, level: int) -> None:
+        self._level = level
+        self._local = threading.local()  # a compressor is not safe to share across threads
+
+    def compress(self, data: bytes) -> bytes:
+        compressor = getattr(self._local, "compressor", None)
+        if compressor is None:
+            compressor = self._local.compressor = zstandard.ZstdCompressor(level=self._level)
+        return compressor.compress(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(zstandard, name)
+
+
+mcap_writer.zstandard = _ZstdAtLevel(ZSTD_LEVEL)
+
 LOG_INDEXES = IndexType.CHUNK | IndexType.METADATA | IndexType.ATTACHMENT  # no MESSAGE
 _FOOTER_LEN = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
 _MAX_TIME_NS = 2**64 - 1
@@ -1190,3 +1216,46 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
                         corrupt_chunks=stats["corrupt_chunks"], bytes_read=stats["bytes_read"],
                         bytes_total=stats["bytes_total"])
 
+
+
+def compact(path: str | os.PathLike[str], *, compression: str = "zstd") -> tuple[int, int]:
+    """Rewrite a closed log (each part of a split set, under its own name) with its messages
+    in log-time order; return (bytes before, bytes after).
+
+    The recorder writes messages as they arrive. A run's relayed copies are byte-identical to
+    plans recorded earlier, and a CAV assigned late gets its predecessors' history replayed:
+    in arrival order those copies are seconds (chunks) away from their originals, where zstd
+    cannot see them. In log-time order each copy sits beside its original (same time), and
+    the log is about 40 % smaller. Every reader sees the same messages in the same order
+    (log time, ties in file order: the order is stable) and the same metadata records; only
+    the channel ids (and :meth:`LogFileReader.topics`' order) follow the new order. Each part
+    appears atomically (written beside it, then renamed), so a crash leaves the original. A
+    truncated part is left as it is (``recover`` is the tool for it)."""
+    first = Path(path)
+    with LogReader(first) as reader:
+        files = [p.path for p in reader.parts()]
+    before = after = 0
+    for part in files:
+        with LogFileReader(part) as src:
+            size = src.read_stats()["bytes_total"]
+            before += size
+            if src.truncated:
+                after += size
+                continue
+            fd, tmp = tempfile.mkstemp(prefix=part.name + ".", suffix=".tmp", dir=part.parent)
+            os.close(fd)
+            try:
+                # chunks end by size only: the result does not depend on how fast this runs
+                with LogWriter(tmp, compression=compression, stamp=False,
+                               clock=time.monotonic, flush_interval_s=math.inf) as writer:
+                    for name, data in src.metadata_records():
+                        writer.add_metadata(name, data)
+                    for rec in src.iter_topics(None):
+                        writer.write(rec.topic, rec.payload, rec.publish_time_ns,
+                                     rec.log_time_ns)
+                os.replace(tmp, part)
+            except BaseException:
+                Path(tmp).unlink(missing_ok=True)
+                raise
+        after += part.stat().st_size
+    return before, after

@@ -141,6 +141,9 @@ class RunConfig:
     max_log_duration_s: float | None = None  # [s of log time] RecorderConfig's, splits the log
     max_log_size_mb: float | None = None  # [MB] RecorderConfig's
     order: str = "fifo"  # crossing-order policy (coordinator/ordering.py, ORDER_POLICIES)
+    # rewrite the closed log in log-time order (recording.compact: ~40 % smaller; the same
+    # messages in the same order for every reader)
+    compact_log: bool = True
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:
@@ -575,6 +578,14 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 live[1].join(5.0)
     stats["wall_s"] = time.perf_counter() - t_launch
     stats["relay_latency_s"] = watch.relay_latency_s
+    if config.compact_log and not stats.get("recorder_terminated", True) \
+            and config.kill_recorder_at_plans is None:
+        from signalfree.launch.recording import compact
+
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        stats["log_bytes_recorded"], stats["log_bytes"] = compact(config.out)
+        stats["compact_cpu_s"] = time.process_time() - cpu0  # benchmarks/scaling.py
+        stats["compact_wall_s"] = time.perf_counter() - wall0
     cpu0, wall0 = time.process_time(), time.perf_counter()
     summary = summarise_log(config.out, price(config.price_period))
     stats["summary_cpu_s"] = time.process_time() - cpu0  # benchmarks/scaling.py

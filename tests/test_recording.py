@@ -410,3 +410,42 @@ def test_overwrite_false_keeps_an_existing_file(log_path: Path) -> None:
         log.write(KEYS.event(), b"x", 0, 0)
     with LogReader(log_path) as log:
         assert log.message_count() == 1
+
+
+def test_compact_keeps_every_message_in_order_and_shrinks_repeats(tmp_path: Path) -> None:
+    """A relay recorded chunks after the plan it copies (a history replay) compresses only
+    once the log is in log-time order: compact() rewrites it so, and every reader sees the
+    same messages, in the same order (ties too), and the same metadata records."""
+    from signalfree.launch.recording import compact
+
+    path = tmp_path / "arrival-order.mcap"
+    plans = [(KEYS.plan(f"v{i % 7}"), plan(f"v{i % 7}", i).encode(), ns(0.01 * i))
+             for i in range(400)]
+    with LogWriter(path, clock=FakeClock()) as log:
+        log.add_metadata("scenario", scenario_metadata(SCENARIO))
+        for i, (topic, payload, t) in enumerate(plans):
+            log.write(topic, payload, t, t)
+            if i % 20 == 19:
+                log.flush()  # a chunk a second, as the recorder's flush interval makes
+        for topic, payload, t in plans:  # the same bytes again, late: a replay
+            log.write(KEYS.relay("w"), payload, t, t)
+        log.add_metadata("part", {"index": "0"})
+    with LogReader(path) as r:
+        before, meta = list(r.messages()), r.metadata_records()
+    size_before, size_after = compact(path)
+    with LogReader(path) as r:
+        assert list(r.messages()) == before
+        assert r.metadata_records() == meta
+        assert not r.truncated
+    assert size_after == os.path.getsize(path) < 0.8 * size_before
+
+
+def test_compact_leaves_a_truncated_log_as_it_is(log_path: Path, tmp_path: Path) -> None:
+    from signalfree.launch.recording import compact
+
+    write_log(log_path)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(log_path.read_bytes()[: int(log_path.stat().st_size * 0.7)])
+    data = cut.read_bytes()
+    assert compact(cut) == (len(data), len(data))
+    assert cut.read_bytes() == data
