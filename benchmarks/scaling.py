@@ -196,7 +196,8 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         "cpu_launcher_s": cpu_launcher, "cpu_forkserver_s": cpu_forkserver,
         "cpu_agents_s": cpu_roles["agents"], "cpu_coordinator_s": cpu_roles["coordinator"],
         "cpu_recorder_s": cpu_roles["recorder"],
-        "cpu_summary_s": stats.get("summary_cpu_s"), "wall_summary_s": stats.get("summary_wall_s"),
+        "cpu_summary_s": stats.get("summary_cpu_s"), "cpu_compact_s": stats.get("compact_cpu_s"),
+        "log_recorded_mb": (stats.get("log_bytes_recorded") or log_bytes) / 1e6, "wall_summary_s": stats.get("summary_wall_s"),
         "cpu_launcher_threads_s": sampler.launcher_threads_s(),
         "load_avg": os.getloadavg(), "cpu_sampler_s": sampler.own_cpu_s,
         "cpu_ms_per_cav_step": 1e3 * cpu_total / steps, "cav_steps": steps,
@@ -319,6 +320,10 @@ def main() -> None:
     print_table(results)
     print()
     print_breakdown(results)
+    for r in results:
+        if r.get("cpu_compact_s") is not None:
+            print(f"{r['case']}: log {r['log_recorded_mb']:.1f} MB as recorded, "
+                  f"{r['log_mb']:.1f} MB compacted ({r['cpu_compact_s']:.1f} s CPU)")
     for r in results:
         if "flat_memory" in r:
             f = r["flat_memory"]
