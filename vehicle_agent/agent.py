@@ -417,6 +417,10 @@ def main(config: AgentConfig) -> int:
                                     crash_at_s)
                     else:
                         _crash(spec.vid, plan.k)
+            # the exit plan is out: keep the token a little (AgentConfig.exit_linger_s), so
+            # that a coordinator lagging behind its plans sees the exit before the token goes
+            stop_linger = threading.Event()
+            stop_linger.wait(config.exit_linger_s)
         finally:
             core.stop()
             bus.close()

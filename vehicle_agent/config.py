@@ -60,8 +60,18 @@ class AgentConfig:
     crash_at_s: float | None = None
     # the channel on the plans relayed to it (ChannelParams.to_dict()); None: a perfect one
     network: dict | None = None
+    # [s wall] how long the token outlives the exit plan. The coordinator takes a token that
+    # goes before the CAV's exit plan has been handled as a vanishing; its plans and the
+    # tokens come on separate subscriber threads, and under load its plan queue can lag the
+    # token by more than its grace (an hour's run on a loaded machine: by 0.7 s), which made
+    # CAVs that had exited "vanished". A crash still takes the token at once.
+    exit_linger_s: float = 2.0
 
     def __post_init__(self) -> None:
+        if isinstance(self.exit_linger_s, bool) or not isinstance(
+                self.exit_linger_s, (int, float)) or not 0 <= self.exit_linger_s < math.inf:
+            raise ConfigError(f"exit_linger_s must be a number of seconds >= 0, got "
+                              f"{self.exit_linger_s!r}")
         k = self.crash_at_k
         if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 0):
             raise ConfigError(f"crash_at_k must be an integer >= 0 or None, got {k!r}")
