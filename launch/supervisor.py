@@ -47,7 +47,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_LEAD_S = 2.0  # [s sim] how far ahead of its admission a CAV's process is started
 MIN_WALL_LEAD_S = 1.0  # [s wall] real time: least head start of a process before its arrival
-REAP_POLL_S = 0.05  # [s wall] re-check a process whose CAV has left until it has exited
+REAP_POLL_S = 0.25  # [s wall] re-check a process whose CAV has left until it has exited
+# (it keeps its token AgentConfig.exit_linger_s after its exit plan: polling faster wastes CPU)
 IDLE_POLL_S = 0.5  # [s wall] re-check for a crashed process when nothing else happens
 
 
