@@ -1252,7 +1252,7 @@ def compact(path: str | os.PathLike[str], *, compression: str = "zstd") -> tuple
                         writer.add_metadata(name, data)
                     for rec in src.iter_topics(None):
                         writer.write(rec.topic, rec.payload, rec.publish_time_ns,
-                                     rec.log_time_ns)
+                                     rec.log_time_ns, sequence=rec.sequence)
                 os.replace(tmp, part)
             except BaseException:
                 Path(tmp).unlink(missing_ok=True)
