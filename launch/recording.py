@@ -57,6 +57,7 @@ import struct
 import tempfile
 import threading
 import time
+import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,7 +69,9 @@ from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap import writer as mcap_writer
+from mcap.writer import CompressionType, IndexType, Writer
+import zstandard
 
 from signalfree.common.bus import key_expr_regex
 from signalfree.common.errors import (
@@ -97,6 +100,32 @@ SKIP_OVERSIZED = "oversized"
 DEFAULT_CHUNK_SIZE = 1024 * 1024  # [bytes] uncompressed; the flush interval usually ends a chunk
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
+ZSTD_LEVEL = 9  # chunks: 6 % smaller than zstd's default 3, at ~4 ms a 400 kB chunk
+
+
+class _ZstdAtLevel:
+    """What mcap's Writer calls to compress a chunk (``zstandard.compress(data)``, which takes
+    zstd's default level 3; the Writer has no level option), at :data:`ZSTD_LEVEL`. Installed
+    as ``mcap.writer.zstandard`` when this module is imported, so it applies to every mcap
+    Writer of the process (any level is read the same way)."""
+
+    def __init__(self, level: int) -> None:
+        self._level = level
+        self._local = threading.local()  # a compressor is not safe to share across threads
+
+    def compress(self, data: bytes) -> bytes:
+        compressor = getattr(self._local, "compressor", None)
+        if compressor is None:
+            compressor = self._local.compressor = zstandard.ZstdCompressor(level=self._level)
+        return compressor.compress(data)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(zstandard, name)
+
+
+mcap_writer.zstandard = _ZstdAtLevel(ZSTD_LEVEL)
+
+LOG_INDEXES = IndexType.CHUNK | IndexType.METADATA | IndexType.ATTACHMENT  # no MESSAGE
 _FOOTER_LEN = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
 _MAX_TIME_NS = 2**64 - 1
 
@@ -214,8 +243,12 @@ class LogWriter:
         except OSError as exc:
             raise LogError(f"cannot write {self.path}: {exc}") from exc
         try:
+            # No message index records: 16 bytes a message, stored uncompressed beside each
+            # chunk (8 % of a run's log); the readers here do not need them, and MCAP readers
+            # (mcap's, Foxglove) read a chunk without them.
             self._writer = Writer(self._file, chunk_size=chunk_size,
-                                  compression=COMPRESSIONS[compression])
+                                  compression=COMPRESSIONS[compression],
+                                  index_types=LOG_INDEXES)
             self._writer.start(profile="", library=f"signalfree {__version__}")
             self._file.flush()
             if stamp:
@@ -444,14 +477,14 @@ def _match_topics(patterns: Iterable[str] | str | None, known: Iterable[str]) ->
         return None
     if isinstance(patterns, str):
         patterns = [patterns]
-    known = list(known)
+    known = set(known)  # once: a run of hours has thousands of topics
     out: set[str] = set()
     for pattern in patterns:
         if "*" in pattern:
             rx = key_expr_regex(pattern)
             hits = {t for t in known if rx.match(t)}
         else:
-            hits = {pattern} & set(known)
+            hits = {pattern} & known
         if not hits:
             raise MissingTopicError(f"no topic matches {pattern!r} in the log")
         out |= hits
@@ -567,12 +600,50 @@ class LogFileReader:
         if self._reader is None:  # pragma: no cover - _open sets one of _scan and _reader
             raise LogError(f"{self.path}: reader not open")
         try:
-            for _, channel, msg in self._reader.iter_messages(
-                    topics=None if wanted is None else sorted(wanted), log_time_order=True):
-                yield RecordedMessage(channel.topic, bytes(msg.data), msg.publish_time,
-                                      msg.log_time, msg.sequence)
-        except (McapError, struct.error, ValueError) as exc:
+            yield from self._indexed(wanted)
+        except (McapError, struct.error, ValueError, zstandard.ZstdError) as exc:
             raise LogError(f"{self.path}: corrupt chunk: {exc}") from exc
+
+    def _indexed(self, wanted: set[str] | None) -> Iterator[RecordedMessage]:
+        """A complete file's messages through its chunk index, in the order of mcap's
+        ``SeekingReader.iter_messages(log_time_order=True)`` (log time, then chunk offset,
+        then position in the chunk), but each message record's channel is read before the
+        rest of it, so a topic not wanted costs almost nothing (3/4 of a run's messages are
+        relayed copies that most readers skip), and the merge compares plain tuples."""
+        summary = self._summary
+        channels = {cid: ch.topic for cid, ch in summary.channels.items()
+                    if wanted is None or ch.topic in wanted}
+        queue: list[tuple] = []  # (log time, chunk offset, index in chunk, ...)
+        for ci in summary.chunk_indexes:
+            if wanted is not None and ci.message_index_offsets \
+                    and not any(cid in channels for cid in ci.message_index_offsets):
+                continue  # nothing wanted in this chunk (by its message index)
+            queue.append((ci.message_start_time, ci.chunk_start_offset, -1, ci))
+        heapq.heapify(queue)
+        unpack_head, unpack_msg = struct.Struct("<BQ").unpack_from, \
+            struct.Struct("<HIQQ").unpack_from
+        while queue:
+            item = heapq.heappop(queue)
+            if item[2] >= 0:
+                yield RecordedMessage(item[3], item[4], item[5], item[0], item[6])
+                continue
+            ci = item[3]
+            offset = ci.chunk_start_offset
+            self._file.seek(offset + 1 + 8)
+            data = _chunk_data(Chunk.read(ReadDataStream(self._file)))
+            pos, end, index = 0, len(data), 0
+            while pos < end:
+                opcode, length = unpack_head(data, pos)
+                body, pos = pos + 9, pos + 9 + length
+                if pos > end:
+                    raise ValueError("a record runs past the end of its chunk")
+                if opcode == Opcode.MESSAGE:
+                    cid, sequence, log_time, publish_time = unpack_msg(data, body)
+                    topic = channels.get(cid)
+                    if topic is not None:
+                        heapq.heappush(queue, (log_time, offset, index, topic,
+                                               data[body + 22:pos], publish_time, sequence))
+                index += 1
 
     def schema_version(self) -> int | None:
         """The message schema the log was written with (None if not recorded)."""
@@ -592,6 +663,24 @@ class LogFileReader:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _chunk_data(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed and checked against its CRC (as mcap's readers)."""
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = bytes(chunk.data)
+    else:
+        raise ValueError(f"unknown chunk compression {chunk.compression!r}")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError(f"chunk CRC mismatch: {zlib.crc32(data):#x}, "
+                         f"recorded {chunk.uncompressed_crc:#x}")
+    return data
 
 
 # -- what every reader does with a payload ----------------------------------------------------
@@ -1127,3 +1216,46 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
                         corrupt_chunks=stats["corrupt_chunks"], bytes_read=stats["bytes_read"],
                         bytes_total=stats["bytes_total"])
 
+
+
+def compact(path: str | os.PathLike[str], *, compression: str = "zstd") -> tuple[int, int]:
+    """Rewrite a closed log (each part of a split set, under its own name) with its messages
+    in log-time order; return (bytes before, bytes after).
+
+    The recorder writes messages as they arrive. A run's relayed copies are byte-identical to
+    plans recorded earlier, and a CAV assigned late gets its predecessors' history replayed:
+    in arrival order those copies are seconds (chunks) away from their originals, where zstd
+    cannot see them. In log-time order each copy sits beside its original (same time), and
+    the log is about 40 % smaller. Every reader sees the same messages in the same order
+    (log time, ties in file order: the order is stable) and the same metadata records; only
+    the channel ids (and :meth:`LogFileReader.topics`' order) follow the new order. Each part
+    appears atomically (written beside it, then renamed), so a crash leaves the original. A
+    truncated part is left as it is (``recover`` is the tool for it)."""
+    first = Path(path)
+    with LogReader(first) as reader:
+        files = [p.path for p in reader.parts()]
+    before = after = 0
+    for part in files:
+        with LogFileReader(part) as src:
+            size = src.read_stats()["bytes_total"]
+            before += size
+            if src.truncated:
+                after += size
+                continue
+            fd, tmp = tempfile.mkstemp(prefix=part.name + ".", suffix=".tmp", dir=part.parent)
+            os.close(fd)
+            try:
+                # chunks end by size only: the result does not depend on how fast this runs
+                with LogWriter(tmp, compression=compression, stamp=False,
+                               clock=time.monotonic, flush_interval_s=math.inf) as writer:
+                    for name, data in src.metadata_records():
+                        writer.add_metadata(name, data)
+                    for rec in src.iter_topics(None):
+                        writer.write(rec.topic, rec.payload, rec.publish_time_ns,
+                                     rec.log_time_ns, sequence=rec.sequence)
+                os.replace(tmp, part)
+            except BaseException:
+                Path(tmp).unlink(missing_ok=True)
+                raise
+        after += part.stat().st_size
+    return before, after

@@ -522,8 +522,10 @@ def main(config: AgentConfig) -> int:
                                     crash_at_s)
                     else:
                         _crash(spec.vid, plan.k)
-            # its exit plan reaches its dependents only through the coordinator: if that is
-            # lost now (or is lost in the linger), stay for the rejoin of the restarted one
+            # the exit plan is out: keep the token a while (AgentConfig.exit_linger_s), so that a
+            # coordinator lagging behind its plans sees the exit before the token goes; and its
+            # exit plan reaches its dependents only through the coordinator: if that is lost
+            # now (or is lost in the linger), stay for the rejoin of the restarted one
             coordinator.linger(config.exit_linger_s, config.wait_timeout_s)
         finally:
             watch.undeclare()
