@@ -19,7 +19,9 @@ included), gap to the floor, control delay, stops per vehicle, throughput, viola
 outside fuel model such as HBEFA): each scorer is a function ``scorer(cv_trips) ->
 {column: value}`` given :func:`cv_trips` (vid -> ``analysis/trips.Trip`` of every completed
 CV trip); its columns are added to the log's row (``Row.extra``) and printed after the
-others. There is none yet.
+others. The one there is ``launch/hbefa.py``'s: the mean fuel per CV trip by the run's own
+CV model beside SUMO's HBEFA Euro 6 petrol car over the same speed profiles (an outside check
+of the CV model, ``docs/models.md`` §3.1).
 
 Bad input, one line and exit 2: SUMO not installed (``pip install 'signalfree[sumo]'``), a
 log without its ``scenario`` and ``params`` metadata, a log that is not a log.
@@ -46,7 +48,13 @@ if TYPE_CHECKING:
     from signalfree.launch.logs import RunLog
 
 CvScorer = Callable[[Mapping[str, "Trip"]], Mapping[str, float | None]]
-CV_SCORERS: tuple[CvScorer, ...] = ()  # e.g. launch/hbefa.py's fuel column, when it exists
+def _hbefa_columns(cv_trips: Mapping[str, Trip]) -> Mapping[str, float | None]:
+    from signalfree.launch.hbefa import cv_fuel_columns
+
+    return cv_fuel_columns(cv_trips)
+
+
+CV_SCORERS: tuple[CvScorer, ...] = (_hbefa_columns,)
 
 
 def cv_trips(log: RunLog) -> dict[str, Trip]:

@@ -18,6 +18,7 @@ Use::
     fuel_g = hbefa_fuel_g(t_s, v_mps)                       # one profile, default class
     rows = score_trips(log)                                  # every CV trip of a RunLog
     fit = fit_willans(rows)                                  # WillansFit: α0, α1, R²
+    cv_fuel_columns(cv_trips)      # signalfree baseline's CV columns: model vs HBEFA [g/CV]
 
 ``signalfree`` users reach it through ``benchmarks/cv_fit.py`` (the fit, printed) and the
 study report's sources section.
@@ -35,6 +36,7 @@ import numpy as np
 from signalfree.common.errors import ConfigError, SignalfreeError
 from signalfree.common.messages import PlanMessage
 from signalfree.common.params import Params
+from signalfree.launch.analysis.trips import Trip
 from signalfree.launch.sumo_baseline import INSTALL_HINT, find_binary
 
 # A Euro 6 petrol passenger car (HBEFA 4.2 as shipped with SUMO 1.28): the CV the paper's cost
@@ -156,6 +158,18 @@ def score_plans(plans: Mapping[str, Sequence[PlanMessage]], params: Params,
 def score_trips(log, emission_class: str = DEFAULT_CLASS) -> list[TripScore]:
     """:func:`score_plans` over a :class:`~signalfree.launch.logs.RunLog` (its own params)."""
     return score_plans(log.plans, log.params or Params(), emission_class)
+
+
+def cv_fuel_columns(cv_trips: Mapping[str, Trip],
+                    emission_class: str = DEFAULT_CLASS) -> dict[str, float | None]:
+    """``signalfree baseline``'s CV scorer (``baseline.CV_SCORERS``): the mean fuel per
+    completed CV trip [g], by the run's own model and by HBEFA over the same profiles."""
+    if not cv_trips:
+        return {"CV fuel, model [g]": None, "CV fuel, HBEFA [g]": None}
+    trips = [cv_trips[vid] for vid in sorted(cv_trips)]
+    model = float(np.mean([t.fuel_g for t in trips]))
+    hb = float(np.mean([hbefa_fuel_g(t.t_s, t.v_mps, emission_class) for t in trips]))
+    return {"CV fuel, model [g]": model, "CV fuel, HBEFA [g]": hb}
 
 
 def _r2(y: np.ndarray, yhat: np.ndarray) -> float:

@@ -33,8 +33,12 @@ def test_baseline_of_a_log_uses_its_own_arrivals(small_log, capsys) -> None:
     # nothing beats each CAV alone on an empty road, and a signal makes someone wait
     assert min(r["mean_s"] for r in rows.values()) == rows["solo (each CAV alone)"]["mean_s"]
     assert rows["SUMO static signal"]["mean_s"] > own["mean_s"]
+    # the CV model beside HBEFA's, over the log's own CV trips
+    model, hbefa = own["extra"]["CV fuel, model [g]"], own["extra"]["CV fuel, HBEFA [g]"]
+    assert model > 0 and hbefa > 0
     code, out, _ = run_cli(capsys, "baseline", small_log)
     assert code == 0 and "SUMO actuated signal" in out and "stops/veh" in out
+    assert "CV fuel, HBEFA [g]" in out
 
 
 def test_cv_scorers_get_the_logs_cv_trips_and_add_columns(small_log) -> None:

@@ -115,4 +115,8 @@ def test_an_exited_cav_is_kept_until_its_last_dependent_has_rejoined():
         assert [m.k for t, m in relays if (t, m.vid) == ("v2", "v1")] == lacks
     new.end_rebuild()
     record(new, plan(new, "v2", 3))
-    assert "v1" not in new  # forgotten again once the rebuild is over
+    # kept while v2, its dependent, may still vanish (v2's dependents would inherit v1) ...
+    assert "v1" in new
+    record(new, plan(new, "v2", 4, status="exit"))
+    record(new, plan(new, "v3", 2))  # the book collects first thing on a change
+    assert "v1" not in new  # ... and forgotten once no dependent of it may
