@@ -51,12 +51,14 @@ BASES = [
     EventMessage("vanished", "v1", 3.0, "coordinator", {"k": 3}).to_dict(),
 ]
 
+# msgpack packs integers in [-2**63, 2**64 - 1]; a larger one is the generator's error
+msgpack_ints = st.integers(min_value=-2**63, max_value=2**64 - 1)
 odd_values = st.one_of(
-    st.none(), st.booleans(), st.integers(min_value=-2**63, max_value=2**64 - 1),
+    st.none(), st.booleans(), msgpack_ints,
     st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12),
     st.binary(max_size=12), st.lists(st.floats(allow_nan=True), max_size=5),
-    st.lists(st.lists(st.integers(), max_size=3), max_size=3),
-    st.dictionaries(st.text(max_size=4), st.integers(), max_size=3),
+    st.lists(st.lists(msgpack_ints, max_size=3), max_size=3),
+    st.dictionaries(st.text(max_size=4), msgpack_ints, max_size=3),
     st.sampled_from(["v1", "v2", "ghost", "N", "S", "cv", "exit", "vanished", "", "a/b", "*"]),
 )
 
