@@ -747,6 +747,10 @@ class ExchangeBook:
             return RejoinDecision(vid, assigned=d.assigned, complete=True, dropped=d.dropped,
                                   detail=d.detail)
         restored: list[str] = []
+        # what the books held of each set before: a live book (no rebuild) has relayed that
+        # much to every dependent, and relays what the rejoin adds as record_plan would
+        known = {x: len(self._cavs[x].history) for x in (vid, msg.source)
+                 if x is not None and x in self._cavs}
         if msg.part in self._parts.get(vid, ()):  # again (a publisher's cache): the newer wins
             if msg.part == 0:
                 self._absorb(self._cavs[vid], vid, msg.plans)
@@ -770,6 +774,8 @@ class ExchangeBook:
         self._link()
         for x in restored:
             relays.extend(self._tails(x))
+            if not self._rebuilding:
+                relays.extend(self._live_tails(x, known.get(x, 0)))
         if complete:
             for x in self._sources_of(vid):
                 relays.extend(self._tails(x, only=vid))
@@ -903,6 +909,17 @@ class ExchangeBook:
                 out.extend((dep, p) for p in cav.history[held:])
                 self._have[(dep, x)] = len(cav.history)
         return out
+
+    def _live_tails(self, x: str, start: int) -> list[tuple[str, bytes]]:
+        """A live book's answer to a rejoin that grew I_x (a CAV that lost the coordinator
+        through a router outage, while the coordinator kept its books): what was added from
+        ``start`` on goes to every dependent of ``x`` that has not rejoined, as record_plan
+        would have relayed it (their copies recovered later are then duplicates)."""
+        cav = self._cavs.get(x)
+        if cav is None:
+            return []
+        return [(dep, p) for dep in cav.dependents if dep not in self._complete
+                for p in cav.history[start:]]
 
     # -- misc ---------------------------------------------------------------------------
     def _note(self, note: str) -> None:
