@@ -15,9 +15,10 @@ fleet) deterministically and writes one MCAP log. The pieces:
    tokens and data probes; after 30 s: one line, exit code 3); the recorder, the coordinator
    and this process use router 0, the agents the others, round-robin.
 3. The recorder, then the coordinator are started, each waited for through its liveliness
-   token, never a sleep. The coordinator runs under a ``NodeSupervisor``
-   (``launch/node_supervisor.py``): restarted when it crashes (or a ``[[fault]]`` kills it),
-   given up at its third crash (exit code 3). Every node dies with this process
+   token, never a sleep. Each runs under a ``NodeSupervisor``
+   (``launch/node_supervisor.py``): restarted when it crashes (or a ``[[fault]]`` kills it,
+   ``launch/node_faults.py``, which also crashes routers), given up at its third crash (exit
+   code 3); a restarted recorder continues the log as a new part. Every node dies with this process
    (``launch/parent_death.py``). Then the agents are started over the run, each shortly before its
    CAV is admitted, and reaped once it has left (``launch/supervisor.py`` has the start
    trigger of each time mode): only the CAVs in the control zone and a small lead have a
@@ -49,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from signalfree.launch.mesh import MESH_TIMEOUT_S
-from signalfree.launch.restarts import NodeFaults, RecorderSupervisor
+from signalfree.launch.node_faults import FAULT_POLL_S, NodeFaults
 from signalfree.launch.supervisor import DEFAULT_LEAD_S, AgentSupervisor
 
 log = logging.getLogger(__name__)
@@ -433,6 +434,11 @@ class _Watch:
         with self.cond:
             return self.cond.wait_for(predicate, timeout=timeout)
 
+    def run_time_s(self) -> float:
+        """The run's sim time [s]: the latest plan time seen (node faults are due by it)."""
+        with self.cond:
+            return self.t_max
+
 
 def main(config: RunConfig) -> tuple[dict, int]:
     """Run the scenario as separate processes; return (summary, exit code)."""
@@ -481,7 +487,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
     watch = _Watch(measure_relay=config.measure_relay)
     progress = None
     supervisor = None
-    recorders = node_faults = None
+    recorder = node_faults = None
     nodes: list = []
     code = 0
     import tempfile
@@ -519,12 +525,15 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 max_log_duration_s=config.max_log_duration_s,
                 max_log_size_mb=config.max_log_size_mb,
                 security=security(RECORDER), connect_retry_s=NODE_CONNECT_RETRY_S)
-            recorders = RecorderSupervisor(ctx, _recorder_target, rec_cfg, watch,
-                                           keys.recorder_alive(), start_lock=mesh.lock)
-            if not recorders.start():
+            recorder = _node_supervisor("recorder", ctx, _recorder_target, procs, watch,
+                                        keys.recorder_alive(), mesh.lock,
+                                        lambda attempt: _recorder_config(rec_cfg, watch,
+                                                                         attempt),
+                                        may_finish=True)
+            nodes = [recorder]
+            recorder.start()
+            if keys.recorder_alive() not in watch.alive:
                 raise SignalfreeError("the recorder did not become ready")
-            node_faults = NodeFaults([f for f in config.faults if f.target != "coordinator"],
-                                     watch, recorders, mesh)
             # the coordinator first: agents start over the run and announce once it is up
             roster = None if config.realtime else tuple(sc.roster())
             coord_cfg = CoordinatorConfig(endpoint=router.endpoint, run_id=config.run_id,
@@ -536,9 +545,12 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                           plan_limits=PlanLimits.of(params),
                                           limits=params.limits,
                                           local_processes=True)
-            coordinator = _coordinator_supervisor(ctx, procs, coord_cfg, watch, keys,
-                                                  lambda: supervisor, mesh.lock)
-            nodes = [coordinator]
+            coordinator = _node_supervisor(
+                "coordinator", ctx, _coordinator_target, procs, watch, keys.coordinator_alive(),
+                mesh.lock, lambda attempt: _coordinator_config(coord_cfg, supervisor, attempt),
+                # a reordering policy's order book is not rebuilt from the rejoins: no restart
+                restart=coord_cfg.order == "fifo")
+            nodes.append(coordinator)
             coordinator.start()
             if keys.coordinator_alive() not in watch.alive:
                 raise SignalfreeError("the coordinator did not become ready")
@@ -573,26 +585,21 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                          lead_s=_start_lead_s(config),
                                          realtime=config.realtime, wall_epoch_s=epoch)
             watch.on_stamp = supervisor.observe
-            coordinator_faults = _NodeFaults(config, {"coordinator": coordinator}, watch)
-            watch.on_gone = lambda key: supervisor.poke() \
-                if key == keys.coordinator_alive() else None
+            node_faults = NodeFaults(config.faults, {n.name: n for n in nodes}, mesh,
+                                     now_s=watch.run_time_s)
+            node_keys = {keys.coordinator_alive(), keys.recorder_alive()}
+            watch.on_gone = lambda key: supervisor.poke() if key in node_keys else None
             if config.progress:
                 progress = _progress_bar(n * (params.road.exit_step + 1))
             killer = None
             if config.kill_recorder_at_plans is not None:
                 killer = _in_thread(lambda: stats.__setitem__(
                     "killed_recorder", _kill_recorder_once_logged(
-                        watch, recorders.process, config.out, n,
+                        watch, recorder, config.out, n,
                         config.kill_recorder_at_plans, config.timeout_s)))
             hung, gave_up = _supervise_agents(supervisor, watch, progress, config.timeout_s,
-                                              config.observer, nodes, coordinator_faults)
-            for node in nodes:
-                node.stop()
-            stats["nodes"] = [node.to_dict() for node in nodes]
-            stats["coordinator_faults"] = coordinator_faults.injected
-            if gave_up is not None:
-                code = 3
-                stats["node_failure"] = gave_up
+                                              config.observer, nodes, node_faults)
+            coordinator.stop()
             if killer is not None:
                 killer.join(config.timeout_s)
             stats["agents"] = supervisor.stats()
@@ -604,26 +611,30 @@ def main(config: RunConfig) -> tuple[dict, int]:
             failed.update({v: None for v in hung})
             stats["agent_exitcodes"] = failed
             # the recorder stops by itself once every CAV's end is recorded: its exit plan, or
-            # the coordinator's "vanished" event; the wait is only a safety net
-            node_faults.stop()
-            ended = recorders.finish(0.0 if hung or gave_up else RECORDER_END_TIMEOUT_S)
-            stats["recorder_terminated"] = not ended
-            if not ended:
+            # the coordinator's "vanished" event; until then it is restarted if it crashes, and
+            # the wait is only a safety net
+            if hung or gave_up is not None:
+                recorder.stop()  # the run has failed: the recorder is stopped, not waited for
+            ended = recorder.wait_finished(RECORDER_END_TIMEOUT_S)
+            recorder.stop()
+            if gave_up is None and recorder.gave_up:
+                gave_up = recorder.reason
+            if gave_up is not None:
+                code = 3
+                stats["node_failure"] = gave_up
+            stats["recorder_terminated"] = not ended and recorder.proc.is_alive()
+            if stats["recorder_terminated"]:
                 log.error("the recorder had not recorded every CAV's end; stopping it")
-                recorders.process.terminate()
-                recorders.process.join(10.0)
-            procs["recorder"] = recorders.process
+                recorder.proc.terminate()
+                recorder.proc.join(10.0)
         finally:
-            if recorders is not None:
-                recorders.stop_restarting()
-                procs["recorder"] = recorders.process
-            if node_faults is not None:
-                stats["node_faults"] = node_faults.kills
-                node_faults.stop()
-            if progress is not None:
-                progress.close()
             for node in nodes:
                 node.stop()
+            stats["nodes"] = [node.to_dict() for node in nodes]
+            if node_faults is not None:
+                stats["node_faults"] = node_faults.injected
+            if progress is not None:
+                progress.close()
             if supervisor is not None:  # agents still running after an error or the timeout
                 procs.update(supervisor.running())
             for name, p in procs.items():
@@ -656,10 +667,9 @@ def main(config: RunConfig) -> tuple[dict, int]:
                       "wall_s": stats["wall_s"], "agent_exitcodes": stats.get("agent_exitcodes"),
                       "agent_processes": stats.get("agents"),
                       "secure": stats["secure"],
-                      "recorder": None if recorders is None else recorders.report(),
+                      "nodes": stats.get("nodes", []),
                       "router_restarts": mesh.restarts,
-                      "node_faults": stats.get("node_faults", [])
-                      + stats.get("coordinator_faults", []),
+                      "node_faults": stats.get("node_faults", []),
                       "restarts": [r for node in stats.get("nodes", ())
                                    for r in node["restarts"]],
                       "node_failure": stats.get("node_failure")}
@@ -730,84 +740,62 @@ def _supervise_agents(supervisor, watch: _Watch, progress, timeout_s: float,
         supervisor.wait(min(wake, max(0.0, deadline - time.monotonic())))
 
 
-FAULT_POLL_S = 0.02  # [s wall] how often a node fault that is not due yet is looked at
+TOKEN_GONE_TIMEOUT_S = 10.0  # [s wall] a crashed node's token, then it is restarted anyway
+NODE_READY_TIMEOUT_S = 30.0  # [s wall] a (re)started node's token
 
 
-class _NodeFaults:
-    """The scenario's coordinator faults (``launch/faults.py``), injected from the launcher's
-    loop when the run's sim time (the latest plan time the launcher has seen, as for the
-    recorder's and the router's faults, ``launch/restarts.py``) reaches their ``at_s``."""
-
-    def __init__(self, config: RunConfig, nodes: dict, watch: _Watch) -> None:
-        self._pending = sorted((f for f in config.faults if f.target in nodes),
-                               key=lambda f: f.at_s)
-        self._nodes = nodes
-        self._watch = watch
-        self._killed: dict[str, int] = {}  # node -> the attempt (process number) last killed
-        self.injected: list[dict] = []
-
-    @property
-    def pending(self) -> bool:
-        return bool(self._pending)
-
-    def _now_s(self) -> float:
-        with self._watch.cond:
-            return self._watch.t_max
-
-    def inject(self) -> None:
-        while self._pending:
-            now = self._now_s()
-            fault = self._pending[0]
-            if now < fault.at_s:
-                return
-            node = self._nodes[fault.target]
-            if self._killed.get(fault.target) == node.attempt or node.gave_up:
-                return  # the last kill is not handled yet: this one waits for the restart
-            self._pending.pop(0)
-            self._killed[fault.target] = node.attempt
-            node.restart = fault.restart
-            if not node.kill(injected=True):
-                log.warning("fault on the %s at %.3f s skipped: it is not running",
-                            fault.target, fault.at_s)
-            self.injected.append({"target": fault.target, "at_s": fault.at_s, "run_s": now})
-
-
-def _coordinator_supervisor(ctx, procs: dict, coord_cfg, watch: _Watch, keys, agents,
-                            start_lock):
-    """The coordinator's :class:`NodeSupervisor`: each start forks it with the same
-    configuration; a restart adds ``restarted`` and the CAVs ``agents()`` (the
-    AgentSupervisor, once there) has seen finish; ready when its token (re)appears."""
-    import dataclasses
-
+def _node_supervisor(name: str, ctx, target, procs: dict, watch: _Watch, key: str, start_lock,
+                     config_of, *, restart: bool = True, may_finish: bool = False):
+    """The :class:`NodeSupervisor` of one node process (the recorder, the coordinator): each
+    start forks ``target(config_of(attempt))`` (``procs[name]`` is the current process), not
+    while a router is down (``start_lock``, ``Mesh.lock``); a restart first waits for the
+    crashed process's token ``key`` to go, so the new one's is not mistaken for it (and an
+    agent sees the coordinator's token change); ready when the token (re)appears."""
     from signalfree.launch.node_supervisor import NodeSupervisor
 
-    key = keys.coordinator_alive()
     appeared = {}
 
     def start(attempt: int):
-        cfg = coord_cfg
-        if attempt:
-            # the new token must come after the old one has gone, or an agent could see no
-            # change (a token that stays) and never rejoin
-            if not watch.wait(lambda: key not in watch.alive, 10.0):
-                log.warning("the crashed coordinator's token is still there after 10 s")
-            sup = agents()
-            cfg = dataclasses.replace(coord_cfg, restarted=True,
-                                      finished=() if sup is None else sup.finished_vids())
+        if attempt and not watch.wait(lambda: key not in watch.alive, TOKEN_GONE_TIMEOUT_S):
+            log.warning("the crashed %s's token is still there after %g s", name,
+                        TOKEN_GONE_TIMEOUT_S)
+        cfg = config_of(attempt)
         with watch.cond:
             appeared["n"] = watch.appeared.get(key, 0)
-        proc = ctx.Process(target=_coordinator_target, args=(cfg,), name="coordinator")
-        with start_lock:  # not while a router is down (launch/restarts.py)
+        proc = ctx.Process(target=target, args=(cfg,), name=name)
+        with start_lock:
             proc.start()
-        procs["coordinator"] = proc
+        procs[name] = proc
         return proc
 
     def ready(proc) -> bool:
         return watch.wait(lambda: watch.appeared.get(key, 0) > appeared["n"]
-                          or not proc.is_alive(), 30.0) and proc.is_alive()
+                          or not proc.is_alive(), NODE_READY_TIMEOUT_S) and proc.is_alive()
 
-    # a reordering policy's order book is not rebuilt from the rejoins: no restart then
-    return NodeSupervisor("coordinator", start, ready=ready, restart=coord_cfg.order == "fifo")
+    return NodeSupervisor(name, start, ready=ready, restart=restart, may_finish=may_finish)
+
+
+def _recorder_config(rec_cfg, watch: _Watch, attempt: int):
+    """The recorder's configuration for start ``attempt``: a restart continues the log as a
+    new part (``resume``) and does not wait for the exits the launcher has already seen."""
+    import dataclasses
+
+    if not attempt:
+        return rec_cfg
+    with watch.cond:
+        ended = frozenset(watch.exited)
+    return dataclasses.replace(rec_cfg, resume=True, ended=ended, overwrite=False)
+
+
+def _coordinator_config(coord_cfg, agents, attempt: int):
+    """The coordinator's configuration for start ``attempt``: a restart adds ``restarted`` and
+    the CAVs ``agents`` (the AgentSupervisor, once there) has seen finish."""
+    import dataclasses
+
+    if not attempt:
+        return coord_cfg
+    return dataclasses.replace(coord_cfg, restarted=True,
+                               finished=() if agents is None else agents.finished_vids())
 
 
 def _start_lead_s(config: RunConfig) -> float:
@@ -854,15 +842,16 @@ def summarise_log(path: Path, price_point) -> dict:
 
 def _kill_recorder_once_logged(watch: _Watch, recorder, path: Path, n_cavs: int, n_plans: int,
                                timeout_s: float) -> dict:
-    """Fault injection (tests): kill -9 the recorder once its log on disk holds ``n_plans``
-    plans. Checked whenever a plan arrives and the file has grown (a flush), with the
-    truncated-log reader every log tool uses (``launch/logs.open_log``). Returns what
-    happened: ``killed`` (the recorder died of this SIGKILL), ``exitcode``, ``plans_on_disk``
-    (the (vid, k) of every plan in the log just before the kill) and a ``note`` when it did
-    not happen."""
+    """Fault injection (tests): kill -9 the recorder (its ``NodeSupervisor``'s first process,
+    so the crash counts as a fault) once its log on disk holds ``n_plans`` plans. Checked
+    whenever a plan arrives and the file has grown (a flush), with the truncated-log reader
+    every log tool uses (``launch/logs.open_log``). Returns what happened: ``killed`` (the
+    recorder died of this SIGKILL), ``exitcode``, ``plans_on_disk`` (the (vid, k) of every
+    plan in the log just before the kill) and a ``note`` when it did not happen."""
     from signalfree.common.errors import ConfigError, LogError
     from signalfree.launch.logs import open_log
 
+    proc = recorder.proc
     deadline = time.monotonic() + timeout_s
     seen, size, on_disk = 0, -1, []
     while True:
@@ -884,26 +873,25 @@ def _kill_recorder_once_logged(watch: _Watch, recorder, path: Path, n_cavs: int,
                 log.warning("reading %s while it is written: %s", path, exc)
         if len(on_disk) >= n_plans:
             break
-        if finished or time.monotonic() >= deadline or not recorder.is_alive():
-            return {"killed": False, "exitcode": recorder.exitcode,
+        if finished or time.monotonic() >= deadline or not proc.is_alive():
+            return {"killed": False, "exitcode": proc.exitcode,
                     "plans_on_disk": sorted(on_disk),
                     "note": f"the log never held {n_plans} plans while the recorder ran "
                             f"({len(on_disk)} on disk)"}
-    report = _kill_process(recorder, "recorder")
+    report = _kill_process(recorder, proc, "recorder")
     return {**report, "plans_on_disk": sorted(on_disk)}
 
 
-def _kill_process(proc, name: str) -> dict:
-    """SIGKILL ``proc`` unless it has already exited (never raises); wait for it and report:
-    ``killed`` is True only if it died of the signal."""
+def _kill_process(node, proc, name: str) -> dict:
+    """SIGKILL ``proc``, the current process of the NodeSupervisor ``node``, as a fault,
+    unless it has already exited (never raises); wait for it and report: ``killed`` is True
+    only if it died of the signal."""
     import signal
 
     note = None
     if proc.exitcode is None:
-        try:
-            proc.kill()
-        except ProcessLookupError:  # exited between the check and the kill
-            pass
+        if node.proc is proc:
+            node.kill(injected=True)
         proc.join(10.0)
     else:
         note = f"the {name} had already exited"

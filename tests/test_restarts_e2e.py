@@ -20,8 +20,10 @@ def test_a_killed_recorder_is_restarted_and_the_summary_says_what_the_log_lacks(
                                  recorder_flush_interval_s=0.1)
     kill = summary["_stats"]["killed_recorder"]
     assert kill["killed"], kill
-    assert summary["run"]["recorder"]["restarts"] == 1
-    assert summary["run"]["recorder"]["exitcodes"] == [-9, 0]
+    recorder = {n["node"]: n for n in summary["run"]["nodes"]}["recorder"]
+    assert len(recorder["restarts"]) == 1 and recorder["restarts"][0]["injected"]
+    assert recorder["exitcodes"] == [-9, 0] and recorder["finished"]
+    assert [r["node"] for r in summary["run"]["restarts"]] == ["recorder"]
     assert summary["log_parts"] == 2 and summary["log_truncated"]  # part 0 was cut off
     plans = plans_of(out)
     assert {tuple(vk) for vk in kill["plans_on_disk"]} <= {
