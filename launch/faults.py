@@ -5,7 +5,7 @@ A fault is ``{kind = "kill", target = "v03", at_s = 42.0}``: the CAV ``target`` 
 (``AgentConfig.crash_at_s`` in a multi-process run; in-process, the agent stops publishing and
 its liveliness token goes). ``target = "recorder"`` or ``"router"`` kills that node once the
 run's sim time (the latest plan time the launcher has seen) reaches ``at_s``; the launcher
-restarts it unless ``restart = false`` (``launch/restarts.py``; the default for nodes is true).
+restarts it unless ``restart = false`` (``launch/node_faults.py``; the default for nodes is true).
 ``target = "coordinator"`` kills -9 the coordinator at that time; the launcher restarts it
 (``launch/node_supervisor.py``: its third crash is not restarted, exit code 3) and the
 restarted coordinator rebuilds its books from the agents (``docs/coordinator.md``,
@@ -31,7 +31,7 @@ from signalfree.common.errors import ConfigError, UnknownKeyError
 
 FAULT_KINDS = ("kill",)
 NODE_TARGETS = ("coordinator", "recorder", "router")
-# launch/restarts.py (recorder, router), launch/node_supervisor.py (coordinator)
+# launch/node_faults.py carries them out (recorder, coordinator: launch/node_supervisor.py)
 SUPPORTED_NODE_TARGETS = ("coordinator", "recorder", "router")
 _FAULT_KEYS = ("kind", "target", "at_s", "restart")
 

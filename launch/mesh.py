@@ -121,7 +121,7 @@ class Mesh:
         it; with ``reopen``, a new router opens on the same endpoint (router 0 listening as
         before, a spoke linked to the hub again). The others reconnect by themselves
         (``common/zenoh_config``: clients and links retry). Returns the wall time it was
-        down [s]. ``launch/restarts.py`` drives it."""
+        down [s]. ``launch/node_faults.py`` drives it."""
         from signalfree.common.zenoh_bus import open_router
 
         with self.lock:

@@ -569,7 +569,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                   security=security(vid), crash_at_s=crash_at_s.get(vid),
                                   network=network)
                 p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{vid}")
-                with mesh.lock:  # not while a router is down (launch/restarts.py)
+                with mesh.lock:  # not while a router is down (Mesh.lock, launch/mesh.py)
                     p.start()
                 if config.realtime:
                     # Real time: each agent ready before the next starts, so that agents
