@@ -7,29 +7,32 @@ process: a fault on it is :meth:`launch.mesh.Mesh.restart` (its session closes u
 client; with ``restart`` true a new router opens on the same endpoint at once).
 
 Each fault is carried out once the run's sim time (``now_s()``: the latest plan time the
-launcher has seen) reaches its ``at_s``, from the launcher's loop: :meth:`NodeFaults.inject`
-on every turn, and the loop wakes every :data:`FAULT_POLL_S` while one is pending. A second
-fault on a node waits until the node has been restarted after the first. ``injected`` lists
-what was done (the summary's ``run.node_faults``).
+launcher has seen) reaches its ``at_s``: at the very plan that makes it so, by a thread
+(:meth:`NodeFaults.start`) woken by ``cond``, the condition the launcher notifies on every
+plan and liveliness change. A second fault on a node waits until the node has been restarted
+after the first (its new process's token notifies ``cond``). :meth:`NodeFaults.inject` is one
+step of it (what is due now), for tests without threads. ``injected`` lists what was done
+(the summary's ``run.node_faults``).
 
 Use (as ``launch/run.py`` does)::
 
     faults = NodeFaults(config.faults, {"coordinator": coord_sup, "recorder": rec_sup}, mesh,
-                        now_s=lambda: watch.t_max)
-    while running:
-        faults.inject()
-        ...
-    faults.injected   # [{"target", "at_s", "run_s", "killed", ...}, ...]
+                        now_s=watch.run_time_s)
+    faults.start(watch.cond)   # a thread
+    ...                        # the run
+    faults.stop()
+    faults.injected            # [{"target", "at_s", "run_s", "killed", ...}, ...]
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 from typing import Callable, Mapping
 
 log = logging.getLogger(__name__)
 
-FAULT_POLL_S = 0.02  # [s wall] how often a node fault that is not due yet is looked at
+SAFETY_POLL_S = 0.5  # [s wall] the thread looks again this often even if not woken
 ROUTER = "router"
 
 
@@ -50,23 +53,54 @@ class NodeFaults:
         self._router_index = router_index
         self._killed: dict[str, int] = {}  # node -> the attempt (process number) last killed
         self.injected: list[dict] = []
+        self._stop = threading.Event()
+        self._cond: threading.Condition | None = None
+        self._thread: threading.Thread | None = None
 
     @property
     def pending(self) -> bool:
         return bool(self._pending)
 
+    def start(self, cond: threading.Condition) -> None:
+        """Carry out the faults in a thread, woken whenever ``cond`` is notified."""
+        if not self._pending:
+            return
+        self._cond = cond
+        self._thread = threading.Thread(target=self._run, name="node-faults", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """No more faults; join the thread."""
+        self._stop.set()
+        if self._cond is not None:
+            with self._cond:
+                self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(30.0)
+
+    def _run(self) -> None:
+        while self._pending and not self._stop.is_set():
+            with self._cond:
+                self._cond.wait_for(lambda: self._stop.is_set() or self._due(), SAFETY_POLL_S)
+            if not self._stop.is_set():
+                self.inject()  # outside the lock: a router's close calls back into it
+
+    def _due(self) -> bool:
+        """Whether the first pending fault may be carried out now."""
+        fault = self._pending[0]
+        if self._now_s() < fault.at_s:
+            return False
+        if fault.target == ROUTER:
+            return True
+        node = self._nodes[fault.target]
+        # a node killed by the last fault and not restarted yet: this one waits for it
+        return self._killed.get(fault.target) != node.attempt or node.gave_up or node.finished
+
     def inject(self) -> None:
-        """Carry out every fault that is due (in ``at_s`` order)."""
-        while self._pending:
+        """Carry out every fault that is due now (in ``at_s`` order)."""
+        while self._pending and self._due():
             now = self._now_s()
             fault = self._pending[0]
-            if now < fault.at_s:
-                return
-            if fault.target != ROUTER:
-                node = self._nodes[fault.target]
-                if self._killed.get(fault.target) == node.attempt and not node.gave_up \
-                        and not node.finished:
-                    return  # the last kill is not handled yet: this one waits for the restart
             self._pending.pop(0)
             record = {"target": fault.target, "at_s": fault.at_s, "run_s": now}
             try:

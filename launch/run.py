@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from signalfree.launch.mesh import MESH_TIMEOUT_S
-from signalfree.launch.node_faults import FAULT_POLL_S, NodeFaults
+from signalfree.launch.node_faults import NodeFaults
 from signalfree.launch.supervisor import DEFAULT_LEAD_S, AgentSupervisor
 
 log = logging.getLogger(__name__)
@@ -587,6 +587,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
             watch.on_stamp = supervisor.observe
             node_faults = NodeFaults(config.faults, {n.name: n for n in nodes}, mesh,
                                      now_s=watch.run_time_s)
+            node_faults.start(watch.cond)
             node_keys = {keys.coordinator_alive(), keys.recorder_alive()}
             watch.on_gone = lambda key: supervisor.poke() if key in node_keys else None
             if config.progress:
@@ -598,7 +599,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
                         watch, recorder, config.out, n,
                         config.kill_recorder_at_plans, config.timeout_s)))
             hung, gave_up = _supervise_agents(supervisor, watch, progress, config.timeout_s,
-                                              config.observer, nodes, node_faults)
+                                              config.observer, nodes)
             coordinator.stop()
             if killer is not None:
                 killer.join(config.timeout_s)
@@ -632,6 +633,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 node.stop()
             stats["nodes"] = [node.to_dict() for node in nodes]
             if node_faults is not None:
+                node_faults.stop()
                 stats["node_faults"] = node_faults.injected
             if progress is not None:
                 progress.close()
@@ -703,18 +705,17 @@ def _agent_endpoints(mesh, scenario) -> dict[str, str]:
     order over the routers other than the hub (``mesh.agent_router``)."""
     return {v.vid: mesh.agent_endpoint(i) for i, v in enumerate(scenario.vehicles)}
 def _supervise_agents(supervisor, watch: _Watch, progress, timeout_s: float,
-                      observer=None, nodes=(), node_faults=None) -> tuple[list[str], str | None]:
+                      observer=None, nodes=()) -> tuple[list[str], str | None]:
     """Start and reap the agents (``launch/supervisor.py``) and supervise the nodes
-    (``launch/node_supervisor.py``, with the scenario's node faults) until every CAV is done,
-    a node has crashed for good, or ``timeout_s`` [s wall] has passed. Returns the vids still
-    running then and the line that says why a node was given up (None if none was). Woken
-    when a start may be due, a CAV has left or the coordinator's token went, with the
-    supervisor's own poll interval as a safety net."""
+    (``launch/node_supervisor.py``; the scenario's node faults come from
+    ``launch/node_faults.py``'s thread) until every CAV is done, a node has crashed for good,
+    or ``timeout_s`` [s wall] has passed. Returns the vids still running then and the line
+    that says why a node was given up (None if none was). Woken when a start may be due, a
+    CAV has left or a node's token went, with the supervisor's own poll interval as a safety
+    net."""
     deadline = time.monotonic() + timeout_s
     seen = 0
     while True:
-        if node_faults is not None:
-            node_faults.inject()
         for node in nodes:
             node.poll()
             if node.gave_up:
@@ -735,8 +736,6 @@ def _supervise_agents(supervisor, watch: _Watch, progress, timeout_s: float,
         if time.monotonic() >= deadline:
             return sorted(supervisor.running()), None
         wake = supervisor.wake_in_s()
-        if node_faults is not None and node_faults.pending:
-            wake = min(wake, FAULT_POLL_S)
         supervisor.wait(min(wake, max(0.0, deadline - time.monotonic())))
 
 

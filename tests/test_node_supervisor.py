@@ -4,6 +4,8 @@ supervised nodes and restarts the router."""
 
 from __future__ import annotations
 
+import threading
+
 import pytest
 
 from signalfree.launch.node_supervisor import MAX_CRASHES, NodeSupervisor
@@ -132,9 +134,11 @@ def test_wait_finished_gives_up_with_the_node():
 class FakeMesh:
     def __init__(self) -> None:
         self.restarted: list[tuple[int, bool]] = []
+        self.done = threading.Event()
 
     def restart(self, i: int, *, reopen: bool = True) -> float:
         self.restarted.append((i, reopen))
+        self.done.set()
         return 0.1
 
 
@@ -173,3 +177,19 @@ def test_a_node_fault_without_a_supervised_node_is_refused():
 
     with pytest.raises(ValueError, match="coordinator"):
         NodeFaults([Fault("kill", "coordinator", 1.0, True)], {}, FakeMesh(), now_s=lambda: 0.0)
+
+
+def test_the_node_fault_thread_acts_when_the_run_time_is_notified():
+    from signalfree.launch.faults import Fault
+    from signalfree.launch.node_faults import NodeFaults
+
+    mesh, now, cond = FakeMesh(), [0.0], threading.Condition()
+    faults = NodeFaults([Fault("kill", "router", 6.0, False)], {}, mesh, now_s=lambda: now[0])
+    faults.start(cond)
+    with cond:
+        now[0] = 6.0  # the plan that makes the run's sim time reach the fault's
+        cond.notify_all()
+    assert mesh.done.wait(30.0)  # a safety net: the notify is the trigger
+    faults.stop()
+    assert mesh.restarted == [(0, False)] and not faults.pending
+    assert faults.injected[0]["restarted"] is False
