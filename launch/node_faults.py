@@ -93,8 +93,10 @@ class NodeFaults:
         if fault.target == ROUTER:
             return True
         node = self._nodes[fault.target]
-        # a node killed by the last fault and not restarted yet: this one waits for it
-        return self._killed.get(fault.target) != node.attempt or node.gave_up or node.finished
+        # a node killed by the last fault and not restarted (and ready) yet: this one waits
+        killed = self._killed.get(fault.target)
+        restarted = killed is None or any(r["attempt"] > killed for r in list(node.restarts))
+        return restarted or node.gave_up or node.finished
 
     def inject(self) -> None:
         """Carry out every fault that is due now (in ``at_s`` order)."""
@@ -113,10 +115,12 @@ class NodeFaults:
 
     def _kill(self, fault) -> dict:
         node = self._nodes[fault.target]
-        self._killed[fault.target] = node.attempt
         node.restart = node.restart and fault.restart
+        attempt = node.attempt
         killed = node.kill(injected=True)
-        if not killed:
+        if killed:
+            self._killed[fault.target] = attempt
+        else:
             log.warning("fault on the %s at %.3f s skipped: it is not running",
                         fault.target, fault.at_s)
         return {"killed": killed}

@@ -1,6 +1,6 @@
 """Node crashes in a multi-process run (issue 11, item 5): a killed coordinator is restarted
-and rebuilds its books from the agents; its third crash ends the run with exit code 3; a
-killed launcher leaves no process of its run behind.
+and rebuilds its books from the agents; its third crash (or the recorder's) ends the run with
+exit code 3; a killed launcher leaves no process of its run behind.
 
 Marked slow: each test runs real processes on loopback Zenoh.
 """
@@ -64,6 +64,20 @@ def test_the_third_coordinator_crash_ends_the_run_with_exit_code_3(tmp_path):
     assert code == 3
     assert "crashed 3 times" in summary["run"]["node_failure"]
     assert len(summary["run"]["restarts"]) == 2
+
+
+def test_the_third_recorder_crash_ends_the_run_with_exit_code_3(tmp_path):
+    # the same rule as the coordinator's, by the same NodeSupervisor; each fault waits for the
+    # restart after the previous one
+    faults = [Fault("kill", "recorder", t, True) for t in (2.0, 3.0, 4.0)]
+    out, summary, code = run(tmp_path, "recorder3", faults)
+    assert code == 3
+    assert summary["run"]["node_failure"].startswith("the recorder crashed 3 times")
+    assert [r["node"] for r in summary["run"]["restarts"]] == ["recorder", "recorder"]
+    recorder = {n["node"]: n for n in summary["run"]["nodes"]}["recorder"]
+    assert recorder["gave_up"] and recorder["exitcodes"] == [-9, -9, -9]
+    assert [f["killed"] for f in summary["run"]["node_faults"]] == [True, True, True]
+    assert summary["log_parts"] == 3
 
 
 def _descendants(pid: int) -> list[int]:
