@@ -27,29 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-
-def _descendants(pid: int) -> list[int]:
-    children: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(d.name))
-    out, todo = [], [pid]
-    while todo:
-        for c in children.get(todo.pop(), []):
-            out.append(c)
-            todo.append(c)
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
+from signalfree.common.processes import descendants, process_running
 
 
 def orphans(vehicles: int, folder: Path, min_processes: int = 5) -> dict:
@@ -59,9 +37,9 @@ def orphans(vehicles: int, folder: Path, min_processes: int = 5) -> dict:
          "--no-progress"], start_new_session=True, stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL)
     cap = time.monotonic() + 120
-    while len(_descendants(launcher.pid)) < min_processes and time.monotonic() < cap:
+    while len(descendants(launcher.pid)) < min_processes and time.monotonic() < cap:
         time.sleep(0.02)
-    nodes = _descendants(launcher.pid)
+    nodes = descendants(launcher.pid)
     roles = {p: _role(p, launcher.pid) for p in nodes}
     os.kill(launcher.pid, signal.SIGKILL)
     t0 = time.monotonic()
@@ -69,7 +47,7 @@ def orphans(vehicles: int, folder: Path, min_processes: int = 5) -> dict:
     last = {}
     while time.monotonic() - t0 < 30:
         for p in nodes:
-            if p not in last and not _alive(p):
+            if p not in last and not process_running(p):
                 last[p] = time.monotonic() - t0
         if len(last) == len(nodes):
             break

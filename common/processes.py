@@ -6,10 +6,14 @@ lost its lease under load, and reconnects): only the first has vanished. Only me
 the peers run on this host (``signalfree run``); across hosts or pid namespaces the answer is
 not known, and the caller must not ask.
 
+``descendants`` lists a process's children, grandchildren and so on, from ``/proc`` (the
+no-orphans test and ``benchmarks/node_faults.py`` watch a launcher's run with it).
+
 Use::
 
-    from signalfree.common.processes import process_running
+    from signalfree.common.processes import descendants, process_running
     process_running(4242)    # True: exists and is not a zombie; False: gone or a zombie
+    descendants(4242)        # [pids] below 4242 (empty without /proc)
 """
 
 from __future__ import annotations
@@ -36,3 +40,27 @@ def process_running(pid: int) -> bool:
             return True
         return True
     return state not in (b"Z", b"X")
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children first, then theirs), read from ``/proc``."""
+    children: dict[int, list[int]] = {}
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return []
+    for name in entries:
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat", "rb") as fh:
+                ppid = int(fh.read().rsplit(b")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(name))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out

@@ -12,11 +12,10 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
-
 from signalfree.common.params import Params
+from signalfree.common.processes import descendants, process_running
 from signalfree.common.scenario import generate
 from signalfree.launch.faults import Fault
 from signalfree.launch.recording import LogReader
@@ -80,31 +79,6 @@ def test_the_third_recorder_crash_ends_the_run_with_exit_code_3(tmp_path):
     assert summary["log_parts"] == 3
 
 
-def _descendants(pid: int) -> list[int]:
-    children: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            children.setdefault(ppid, []).append(int(d.name))
-    out, todo = [], [pid]
-    while todo:
-        for c in children.get(todo.pop(), []):
-            out.append(c)
-            todo.append(c)
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG, /proc")
 def test_a_killed_launcher_leaves_no_process_of_its_run(tmp_path):
     launcher = subprocess.Popen(
@@ -114,17 +88,17 @@ def test_a_killed_launcher_leaves_no_process_of_its_run(tmp_path):
     try:
         # the event: the fork server, the recorder, the coordinator and agents are up
         cap = time.monotonic() + 120
-        while len(_descendants(launcher.pid)) < 5 and time.monotonic() < cap:
+        while len(descendants(launcher.pid)) < 5 and time.monotonic() < cap:
             assert launcher.poll() is None, "the run ended before it could be killed"
             time.sleep(0.05)
-        nodes = _descendants(launcher.pid)
+        nodes = descendants(launcher.pid)
         assert len(nodes) >= 5
         os.kill(launcher.pid, signal.SIGKILL)
         launcher.wait(30)
         cap = time.monotonic() + 30  # generous: the figure itself is measured by a benchmark
-        while any(_alive(p) for p in nodes) and time.monotonic() < cap:
+        while any(process_running(p) for p in nodes) and time.monotonic() < cap:
             time.sleep(0.05)
-        assert [p for p in nodes if _alive(p)] == []
+        assert [p for p in nodes if process_running(p)] == []
     finally:
         if launcher.poll() is None:
             os.killpg(launcher.pid, signal.SIGKILL)
