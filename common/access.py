@@ -51,7 +51,7 @@ TOKENS: dict[Role, tuple[str, ...]] = {
     Role.ROUTER: ("**",),
 }
 RECEIVE: dict[Role, tuple[str, ...]] = {
-    Role.VEHICLE: ("cav/{name}/assign", "cav/{name}/relay", "coord/event"),
+    Role.VEHICLE: ("cav/{name}/assign", "cav/{name}/relay"),
     Role.COORDINATOR: ("cav/*/announce", "cav/*/plan", "cav/*/rejoin"),
     Role.RECORDER: ("**",),
     Role.OBSERVER: ("**",),

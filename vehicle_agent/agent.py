@@ -487,12 +487,8 @@ def main(config: AgentConfig) -> int:
         coordinator = _CoordinatorWatch(core)
         watch = bus.watch_liveliness(keys.coordinator_alive(), coordinator.alive,
                                      coordinator.gone)
-        # the coordinator's "left" event for this CAV: its exit plan is handled, so the
-        # process may end (the linger below waits for it, not for a fixed time)
-        left_sub = zbus.subscribe(keys.event(), coordinator.on_event)
         if not coordinator.up.wait(config.wait_timeout_s):
             log.error("%s: no coordinator within %.0f s", spec.vid, config.wait_timeout_s)
-            left_sub.undeclare()
             watch.undeclare()
             core.stop()
             return 3
@@ -526,14 +522,12 @@ def main(config: AgentConfig) -> int:
                                     crash_at_s)
                     else:
                         _crash(spec.vid, plan.k)
-            # the exit plan is out: keep the token until the coordinator says it has handled
-            # it (its "left" event; at most AgentConfig.exit_linger_s), so that a coordinator
-            # lagging behind its plans sees the exit before the token goes; and its exit plan
-            # reaches its dependents only through the coordinator: if that is lost now (or in
-            # the linger), stay for the rejoin of the restarted one
+            # the exit plan is out: keep the token a while (AgentConfig.exit_linger_s), so that a
+            # coordinator lagging behind its plans sees the exit before the token goes; and its
+            # exit plan reaches its dependents only through the coordinator: if that is lost
+            # now (or is lost in the linger), stay for the rejoin of the restarted one
             coordinator.linger(config.exit_linger_s, config.wait_timeout_s)
         finally:
-            left_sub.undeclare()
             watch.undeclare()
             core.stop()
             bus.close()
@@ -550,18 +544,6 @@ class _CoordinatorWatch:
         self._lock = threading.Lock()
         self._announced = False
         self._lost = False
-        self._left = False  # the coordinator's "left" event for this CAV was seen
-
-    def on_event(self, _key: str, payload: bytes) -> None:
-        try:
-            event = decode_message(payload)
-        except MessageError:
-            return
-        if (isinstance(event, EventMessage) and event.event == EventName.LEFT
-                and event.vid == self.core.spec.vid):
-            with self.core.changed:
-                self._left = True
-                self.core.changed.notify_all()
 
     def alive(self, _key: str) -> None:
         with self._lock:
@@ -589,14 +571,13 @@ class _CoordinatorWatch:
         self.core.announce()
 
     def linger(self, linger_s: float, timeout_s: float) -> None:
-        """After the exit: wait until the coordinator has handled the exit plan (its "left"
-        event), at most ``linger_s`` [s wall], for a loss of the coordinator that would take
-        the exit plan with it; if it is lost, wait (up to ``timeout_s``) until the restarted
-        one has this CAV's rejoin (it re-sends the assignment)."""
+        """After the exit: wait ``linger_s`` [s wall] for a loss of the coordinator that
+        would take the exit plan with it; if it is lost, wait (up to ``timeout_s``) until the
+        restarted one has this CAV's rejoin (it re-sends the assignment)."""
         core = self.core
         with core.changed:
             acks = core.rejoin_acks
-            core.changed.wait_for(lambda: self._lost or self._left, timeout=linger_s)
+            core.changed.wait_for(lambda: self._lost, timeout=linger_s)
             if self._lost:
                 log.warning("%s: exited while the coordinator is lost; waiting for it",
                             core.spec.vid)

@@ -60,8 +60,7 @@ class AgentConfig:
     crash_at_s: float | None = None
     # the channel on the plans relayed to it (ChannelParams.to_dict()); None: a perfect one
     network: dict | None = None
-    # [s wall] how long the process and its token may outlive the exit plan, waiting for the
-    # coordinator's "left" event for it (it ends at once when that comes): the coordinator
+    # [s wall] how long the process and its token outlive the exit plan: the coordinator
     # takes a token that goes before the CAV's exit plan has been handled as a vanishing; its
     # plans and the tokens come on separate subscriber threads, and under load its plan queue
     # can lag the token by more than its grace (an hour's run on a loaded machine: by 0.7 s).
