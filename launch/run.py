@@ -138,6 +138,9 @@ class RunConfig:
     routers: int = 1  # linked routers on loopback (launch/mesh.py), 1..8
     mesh_timeout_s: float = MESH_TIMEOUT_S  # [s wall] wait for the mesh, then exit code 3
     start_lead_s: float = DEFAULT_LEAD_S  # [s sim] an agent starts this far before admission
+    # [s wall] how long an agent's process outlives its exit plan (AgentConfig.exit_linger_s);
+    # None: the agent's default
+    agent_exit_linger_s: float | None = None
     # benchmarks: called with the AgentSupervisor on every turn of the launcher's loop
     observer: object = None
     # benchmarks/attacks.py: called with the routers' endpoints once they listen, before any
@@ -567,7 +570,9 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                   params_dict, config.realtime, epoch,
                                   crash_at_k=config.kill_after.get(vid),
                                   security=security(vid), crash_at_s=crash_at_s.get(vid),
-                                  network=network)
+                                  network=network,
+                                  **({} if config.agent_exit_linger_s is None else
+                                     {"exit_linger_s": config.agent_exit_linger_s}))
                 p = ctx.Process(target=_agent_target, args=(cfg,), name=f"agent-{vid}")
                 with mesh.lock:  # not while a router is down (Mesh.lock, launch/mesh.py)
                     p.start()

@@ -180,13 +180,16 @@ def test_formulation_paper_reproduces_the_loose_relaxation(tmp_path, capsys):
 
 def test_agents_start_shortly_before_arrival_and_results_do_not_change(tmp_path):
     """Sparse traffic, a short lead: never all ten agents alive at once, and the applied
-    states are bit-identical to a run that starts every agent at once (an infinite lead)."""
+    states are bit-identical to a run that starts every agent at once (an infinite lead).
+    No exit linger here: a process that outlives its exit plan by a wall-time linger would
+    make the live count depend on the machine's speed."""
     sc = generate(10, 200, 5, "mixed", P.road, P.body)
     results = {}
     for name, lead in (("late", 0.5), ("all", 1e9)):
         out = tmp_path / f"{name}.mcap"
         summary, code = main(RunConfig(sc, P, out, f"lead{name}", progress=False,
-                                       timeout_s=300, start_lead_s=lead))
+                                       timeout_s=300, start_lead_s=lead,
+                                       agent_exit_linger_s=0.0))
         assert code == 0 and summary["completed"] == 10
         results[name] = (summary["run"]["agent_processes"], applied(plans_of(out)))
     late, everyone = results["late"][0], results["all"][0]
