@@ -8,6 +8,7 @@ Marked slow: each test runs real processes on loopback Zenoh.
 from __future__ import annotations
 
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -93,11 +94,26 @@ def test_a_killed_launcher_leaves_no_process_of_its_run(tmp_path):
             time.sleep(0.05)
         nodes = descendants(launcher.pid)
         assert len(nodes) >= 5
+        # the events: each node's exit, seen on its pidfd (readable once the process ends);
+        # the timeout only ends a hung test, the figure itself is measured by a benchmark
+        pidfds = {}
+        for p in nodes:
+            try:
+                pidfds[p] = os.pidfd_open(p)
+            except ProcessLookupError:
+                pass  # already gone
         os.kill(launcher.pid, signal.SIGKILL)
         launcher.wait(30)
-        cap = time.monotonic() + 30  # generous: the figure itself is measured by a benchmark
-        while any(process_running(p) for p in nodes) and time.monotonic() < cap:
-            time.sleep(0.05)
+        try:
+            pending = set(pidfds.values())
+            while pending:
+                ready, _, _ = select.select(list(pending), [], [], 60.0)
+                if not ready:
+                    break
+                pending -= set(ready)
+        finally:
+            for fd in pidfds.values():
+                os.close(fd)
         assert [p for p in nodes if process_running(p)] == []
     finally:
         if launcher.poll() is None:
