@@ -15,14 +15,49 @@ Use::
 
 Outside the main thread (a node run from a test's thread) no handler is installed; the
 block then ends only by :meth:`request`.
+
+A signal sent to a process lands on any of its threads that does not block it, often one of
+Zenoh's; Python then only sets a flag, and runs the handler when the main thread next
+executes bytecode. A main thread asleep in an untimed ``Condition.wait`` would never run it
+(a recorder once outlived its killed launcher so, its SIGTERM taken by a Zenoh thread).
+:func:`wait_for` is ``Condition.wait_for`` for the main thread of a node that has handlers:
+it sleeps in slices of :data:`HANDLER_LATENCY_S`, so a handler runs within one slice of its
+signal. Every wait of a node's main thread that a handler should end goes through it.
+
+    with cond:
+        done = wait_for(cond, lambda: finished or interrupted, timeout_s)
 """
 
 from __future__ import annotations
 
 import signal
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
+
+HANDLER_LATENCY_S = 0.1  # [s wall] at most this long from a signal to its handler's run
+
+
+def wait_for(cond: threading.Condition, predicate: Callable[[], Any],
+             timeout_s: float | None = None) -> Any:
+    """``cond.wait_for(predicate, timeout_s)`` (``cond`` held by the caller) that lets a
+    signal's handler run within :data:`HANDLER_LATENCY_S` when called from the main thread
+    (module docstring); elsewhere exactly ``cond.wait_for``. Returns the last value of
+    ``predicate``."""
+    if threading.current_thread() is not threading.main_thread():
+        return cond.wait_for(predicate, timeout=timeout_s)
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    result = predicate()
+    while not result:
+        slice_s = HANDLER_LATENCY_S
+        if deadline is not None:
+            slice_s = min(slice_s, deadline - time.monotonic())
+            if slice_s <= 0:
+                break
+        cond.wait(slice_s)  # a timed wait: the handler of a signal caught meanwhile runs here
+        result = predicate()
+    return result
 
 
 class SignalStop:
@@ -75,4 +110,4 @@ class SignalStop:
         """Block until a signal came or :meth:`request` was called (True), or ``timeout_s``
         passed (False)."""
         with self._cond:
-            return self._cond.wait_for(lambda: self.stopped, timeout=timeout_s)
+            return wait_for(self._cond, lambda: self.stopped, timeout_s)

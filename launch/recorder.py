@@ -80,7 +80,7 @@ from signalfree.common.messages import (
     PlanMessage,
     message_stamp,
 )
-from signalfree.common.signals import SignalStop
+from signalfree.common.signals import SignalStop, wait_for
 from signalfree.common.vocabulary import EventName
 from signalfree.common.zenoh_bus import ZenohBus
 from signalfree.common.zenoh_config import check_endpoint, client_config
@@ -317,28 +317,27 @@ class Recorder:
         """Block until ``n`` distinct CAVs' exit plans are written. False on timeout or
         :meth:`interrupt`."""
         with self._cond:
-            self._cond.wait_for(lambda: len(self._exited) >= n or self._interrupted,
-                                timeout=timeout_s)
+            wait_for(self._cond, lambda: len(self._exited) >= n or self._interrupted, timeout_s)
             return len(self._exited) >= n
 
     def wait_for_ends(self, n: int, timeout_s: float | None = None) -> bool:
         """Block until ``n`` distinct CAVs have ended (exit plan written, or declared vanished
         by the coordinator). False on timeout or :meth:`interrupt`."""
         with self._cond:
-            self._cond.wait_for(lambda: self.ends >= n or self._interrupted, timeout=timeout_s)
+            wait_for(self._cond, lambda: self.ends >= n or self._interrupted, timeout_s)
             return self.ends >= n
 
     def wait_for_messages(self, n: int, timeout_s: float | None = None) -> bool:
         """Block until ``n`` messages (of any kind) are written. False on timeout/interrupt."""
         with self._cond:
-            self._cond.wait_for(lambda: sum(self._counts.values()) >= n or self._interrupted,
-                                timeout=timeout_s)
+            wait_for(self._cond, lambda: sum(self._counts.values()) >= n or self._interrupted,
+                     timeout_s)
             return sum(self._counts.values()) >= n
 
     def wait_for_interrupt(self, timeout_s: float | None = None) -> bool:
         """Block until :meth:`interrupt` is called. False on timeout."""
         with self._cond:
-            return self._cond.wait_for(lambda: self._interrupted, timeout=timeout_s)
+            return wait_for(self._cond, lambda: self._interrupted, timeout_s)
 
     def interrupt(self) -> None:
         """Wake every waiter (they return False unless satisfied). Safe from a signal handler."""
