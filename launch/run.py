@@ -434,8 +434,12 @@ class _Watch:
                 self.relay_latency_s.append(now - t0)
 
     def wait(self, predicate, timeout: float) -> bool:
+        """``cond.wait_for``; Ctrl-C (SIGINT, maybe taken by a Zenoh thread) still ends it at
+        once (``common/signals.wait_for``)."""
+        from signalfree.common.signals import wait_for
+
         with self.cond:
-            return self.cond.wait_for(predicate, timeout=timeout)
+            return wait_for(self.cond, predicate, timeout)
 
     def run_time_s(self) -> float:
         """The run's sim time [s]: the latest plan time seen (node faults are due by it)."""

@@ -202,7 +202,7 @@ def test_left_event_on_exit_and_no_vanish_afterwards(bus) -> None:
 def test_vanished_event_is_relayed_to_dependents(bus) -> None:
     coordinator, tap = start(bus)
     a = Agent(bus, "a", "N", 0.0).go()
-    b = Agent(bus, "b", "E", 1.0).go()  # q = a
+    Agent(bus, "b", "E", 1.0).go()  # q = a; b is only a dependent here
     c = Agent(bus, "c", "E", 2.0).go()  # h = b, q = a
     c.plan(0)
     a.plan(0)
