@@ -20,10 +20,16 @@ Two attackers, each against a deterministic ``--secure`` run (``launch/run.py``;
   the coordinator refused. What the router's ACL refuses is dropped there, unseen by any node,
   so it is not counted in the summary.
 
-Prints each attempt's outcome, the flood's rate [messages/s], and the wall time of the run
-with and without the flood (the same scenario, plain ``--secure`` run first).
+Prints each attempt's outcome, the flood's rate [messages/s], the wall and CPU time of every
+run (CPU: this process, which runs the routers, plus every node process), a plain
+(``--no-secure``) unattacked run's too, so the secure mode's overhead is measured in the same
+benchmark run, and, for the flood, the CPU each process burnt (``CpuProfile``: which process
+the flood costs).
 
-Run: ``python benchmarks/attacks.py [--vehicles N] [--attacker VID] [--flood-s S]``
+``--cap-hz HZ`` turns on the router's per-sender cap (``zenoh_security.VEHICLE_KEY_HZ``, off by
+default; the routers run in this process) for every run.
+
+Run: ``python benchmarks/attacks.py [--vehicles N] [--attacker VID] [--flood-s S] [--cap-hz HZ]``
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -204,6 +211,7 @@ class Insider:
     exit_step: int
     flood_s: float = 0.0
     sent: int = 0
+    flood_pid: int | None = None
     flood: tuple[int, float] | None = None
     errors: list[str] = field(default_factory=list)
 
@@ -221,6 +229,7 @@ class Insider:
         # started now: it takes a while to start, and floods from the assignment on
         flood = (start_flood(endpoint, self.folder, self.vid, self.keys, self.flood_s)
                  if self.flood_s > 0 else None)
+        self.flood_pid = None if flood is None else flood.pid
         try:
             with ZenohBus.open(client_config(endpoint, security=sec)) as bus:
                 bus.subscribe(self.keys.assign(self.vid), lambda k, p: assigned.set())
@@ -245,6 +254,91 @@ class Insider:
     def join(self) -> None:
         if self._thread is not None:
             self._thread.join(600)
+
+
+# -- where the CPU goes ------------------------------------------------------------------------
+def _stat(pid: int | str) -> tuple[int, int, int] | None:
+    """(ppid, utime + stime [ticks], start time [ticks]) of a process, None if it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return int(fields[1]), int(fields[11]) + int(fields[12]), int(fields[19])
+
+
+class CpuProfile:
+    """CPU time of this process and of each of its descendants (the fork server's nodes, the
+    flood), sampled from /proc every ``period_s`` [s wall] while it runs; a process keeps its
+    last sample after it ends (so up to ``period_s`` of its CPU is not counted). The recorder
+    is the process with the log open; the coordinator is the first node started after it."""
+
+    def __init__(self, period_s: float = 0.25) -> None:
+        self.period_s = period_s
+        self.cpu: dict[int, int] = {}  # pid -> ticks
+        self.start: dict[int, int] = {}
+        self.parent: dict[int, int] = {}
+        self.recorder: set[int] = set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._base = _stat(os.getpid())[1]
+
+    def __enter__(self) -> "CpuProfile":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._sample()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self._sample()
+
+    def _sample(self) -> None:
+        me = os.getpid()
+        stats = {}
+        for name in os.listdir("/proc"):
+            if name.isdigit():
+                st = _stat(name)
+                if st is not None:
+                    stats[int(name)] = st
+        children: dict[int, list[int]] = {}
+        for pid, (ppid, _, _) in stats.items():
+            children.setdefault(ppid, []).append(pid)
+        todo = list(children.get(me, []))
+        while todo:
+            pid = todo.pop()
+            todo += children.get(pid, [])
+            ppid, ticks, start = stats[pid]
+            self.cpu[pid], self.start[pid], self.parent[pid] = ticks, start, ppid
+            if pid not in self.recorder:
+                try:
+                    if any(os.readlink(f"/proc/{pid}/fd/{fd}").endswith(".mcap")
+                           for fd in os.listdir(f"/proc/{pid}/fd")):
+                        self.recorder.add(pid)
+                except OSError:
+                    pass
+        self.cpu[me] = stats[me][1] - self._base
+
+    def by_process(self, flood_pid: int | None) -> dict[str, float]:
+        """CPU seconds by role: launcher (routers, watch, attackers' sessions), flood,
+        recorder, coordinator, agents (all), fork server."""
+        tick = os.sysconf("SC_CLK_TCK")
+        me = os.getpid()
+        nodes = sorted((p for p in self.cpu if p not in (me, flood_pid)
+                        and self.parent.get(p) != me), key=lambda p: self.start[p])
+        server = {p for p in self.cpu if self.parent.get(p) == me and p != flood_pid}
+        coordinator = next((p for p in nodes if p not in self.recorder), None)
+        out = {"launcher (routers, watch, attackers)": self.cpu[me] / tick,
+               "flood": self.cpu.get(flood_pid, 0) / tick,
+               "recorder": sum(self.cpu[p] for p in self.recorder) / tick,
+               "coordinator": self.cpu.get(coordinator, 0) / tick,
+               "agents": sum(self.cpu[p] for p in nodes
+                             if p not in self.recorder and p != coordinator) / tick,
+               "fork server": sum(self.cpu[p] for p in server) / tick}
+        return out
 
 
 # -- the script --------------------------------------------------------------------------------
@@ -275,11 +369,12 @@ def audited(path: Path) -> dict:
         return audit(run)
 
 
-def run_once(sc, params, out: Path, run_id: str, **kw) -> tuple[dict, int, float]:
+def run_once(sc, params, out: Path, run_id: str, secure: bool = True,
+             **kw) -> tuple[dict, int, float]:
     from signalfree.launch.run import RunConfig, main
 
     t0 = time.perf_counter()
-    summary, code = main(RunConfig(sc, params, out, run_id, progress=False, secure=True,
+    summary, code = main(RunConfig(sc, params, out, run_id, progress=False, secure=secure,
                                    timeout_s=600, **kw))
     return summary, code, time.perf_counter() - t0
 
@@ -294,8 +389,18 @@ def main() -> None:
                          "unattacked run's wall time, so it outlasts the run)")
     ap.add_argument("--keep", type=Path, default=None,
                     help="write the logs and credentials here (default: a temporary folder)")
+    ap.add_argument("--cap-hz", type=float, default=None,
+                    help="the router's per-sender cap per vehicle key [1/s] "
+                         "(zenoh_security.VEHICLE_KEY_HZ; default: none)")
     args = ap.parse_args()
+    from secure import cpu_s  # benchmarks/secure.py: this process + every node process
+
+    from signalfree.common import zenoh_security
     from signalfree.launch.inprocess import run_inprocess
+
+    zenoh_security.VEHICLE_KEY_HZ = args.cap_hz  # the routers run in this process
+    print(f"router cap per vehicle key: {args.cap_hz or 'none'}; load average "
+          f"{os.getloadavg()[0]:.1f}")
 
     params = Params()
     sc = generate(args.vehicles, 700, args.seed, "mixed", params.road, params.body)
@@ -323,9 +428,19 @@ def main() -> None:
         for a in attempts:
             print(f"  {'refused at connect' if a.refused else 'CONNECTED'}: {a.how} ({a.detail})")
 
-        # 2. the insider: a plain secure run, then the same with every forged message, then
+        # 2. the secure mode's cost: the same scenario plain (--no-secure), unattacked
+        c0 = cpu_s()
+        summary, code, wall = run_once(sc, params, tmp / "plain.mcap", "atk-plain",
+                                       secure=False)
+        cpus = {"plain, unattacked": cpu_s() - c0}
+        walls_plain = wall
+        print(f"plain (--no-secure), unattacked: exit {code}, {wall:.1f} s wall, "
+              f"{cpus['plain, unattacked']:.1f} s CPU, completed {summary['completed']}")
+
+        # 3. the insider: a plain secure run, then the same with every forged message, then
         # with the flood too (each with its own credentials folder: a run's own materials)
         walls: dict[str, float] = {}
+        profiles: dict[str, dict[str, float]] = {}
         for label, flood_s in (("unattacked", None), ("forged messages", 0.0),
                                ("forged messages + flood", args.flood_s)):
             if flood_s is None and walls:
@@ -339,8 +454,13 @@ def main() -> None:
                 insider = Insider(folder, attacker, keys, vids, exit_step, flood_s=flood_s)
                 hook = {"on_routers": insider.on_routers}
             out = tmp / f"in-{len(walls)}.mcap"
-            summary, code, wall = run_once(sc, params, out, keys.run_id, credentials=folder,
-                                           **hook)
+            c0 = cpu_s()
+            with CpuProfile() as profile:
+                summary, code, wall = run_once(sc, params, out, keys.run_id,
+                                               credentials=folder, **hook)
+            cpus[label] = cpu_s() - c0
+            profiles[label] = profile.by_process(None if insider is None
+                                                 else insider.flood_pid)
             walls[label] = wall
             if insider is not None:
                 insider.join()
@@ -349,7 +469,7 @@ def main() -> None:
             completed = [v for v, ms in logged_plans(out).items()
                          if any(m.status == "exit" and m.k == exit_step for m in ms)]
             print(f"insider ({attacker}'s credentials), {label}: exit {code}, {wall:.1f} s "
-                  f"wall, violations among the other CAVs {len(others)}, all violations "
+                  f"wall, {cpus[label]:.1f} s CPU, violations among the other CAVs {len(others)}, all violations "
                   f"{len(summary['safety']['violations'])}, CAVs completed "
                   f"{len(completed)}/{len(vids)}, agent exit codes "
                   f"{summary['run']['agent_exitcodes'] or 'all 0'}, audit read the log: "
@@ -365,7 +485,15 @@ def main() -> None:
                           f"from one Python process")
         base = walls["unattacked"]
         for label, wall in walls.items():
-            print(f"wall {label}: {wall:.1f} s ({wall / base:.2f}x the unattacked run)")
+            print(f"wall {label}: {wall:.1f} s ({wall / base:.2f}x the unattacked run), CPU "
+                  f"{cpus[label]:.1f} s ({cpus[label] / cpus['unattacked']:.2f}x)")
+        print(f"secure/plain, unattacked: wall {base / walls_plain:.2f}x "
+              f"({base:.1f} s / {walls_plain:.1f} s), CPU "
+              f"{cpus['unattacked'] / cpus['plain, unattacked']:.2f}x "
+              f"({cpus['unattacked']:.1f} s / {cpus['plain, unattacked']:.1f} s)")
+        for label, by in profiles.items():
+            print(f"CPU by process [s], {label}: " + ", ".join(
+                f"{name} {s:.1f}" for name, s in by.items()))
 
 
 if __name__ == "__main__":

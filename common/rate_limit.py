@@ -14,9 +14,12 @@ so a vehicle flooding its event key also slows its plans and no one else's; any 
 own. On a secure run the router's access control already ties a vehicle's keys to its
 credentials, so the key names the sender.
 
-Why here and not the router's ``downsampling``: that drops any message closer than ``1/freq``
-to the previous one on a key, so a genuine exit plan sent right after the last step's plan
-would be lost. A bucket lets a burst through and limits only the sustained rate.
+Why here and not the router's ``downsampling``: that is a minimum interval (``1/freq``) per
+rule and per session, without a burst, and genuine plans of one vehicle reach the router
+microseconds apart whenever a loaded sender's link hands several over at once: measured, every
+cap that would cut a flood dropped genuine plans and broke deterministic runs
+(``zenoh_security.VEHICLE_KEY_HZ``, off by default; docs/security.md, "Limits"). A bucket lets
+bursts through and limits only the sustained rate.
 
 The limits (``common/params.py`` ``LimitParams``) are sized far above any genuine sender: a
 vehicle sends one plan per MPC step (a few hundred per second at most on this machine, about

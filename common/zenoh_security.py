@@ -29,10 +29,16 @@ too):
   publish nothing (the recorder declares its token ``recorder/alive``);
 - a router (router-to-router links) may do anything.
 
+Rate, at the router (off by default, ``VEHICLE_KEY_HZ``): each vehicle key takes in at most
+that many puts a second from a session (Zenoh's ``downsampling``, :func:`downsampling_list`),
+so a vehicle flooding its own keys is cut before the router forwards it to anyone; it also
+drops genuine plans that arrive closer together (see ``VEHICLE_KEY_HZ``).
+
 Use::
 
     m = create_materials(folder, run_id, ["v01", "v02"], tls=True)
-    router_part(m)          # dict fragment: usrpwd dictionary, access_control, TLS listen
+    router_part(m)          # dict fragment: usrpwd dictionary, access_control, TLS listen,
+                            # downsampling if VEHICLE_KEY_HZ is set (off by default)
     client_part(m.node("v01"))  # dict fragment: user/password, TLS client cert
     check_node(m.node("v01"))   # CredentialsError naming the node and the file, or None
 
@@ -375,6 +381,35 @@ def acl_dict(run_id: str, nodes: Mapping[str, Role], *, tls: bool = False) -> di
             "subjects": subjects, "policies": policies}
 
 
+# The router's per-sender cap [messages/s per vehicle key], None: none (the default). Set, at
+# most this many puts a second on each of a vehicle's own keys (plan, announce, event, rejoin)
+# are taken in from a session; the rest is dropped where it enters the router, before it is
+# forwarded to anyone (Zenoh's ``downsampling``). It is off because Zenoh's downsampling is a
+# minimum interval (1/hz) per rule and per session, not a bucket: genuine plans of one vehicle
+# reach the router microseconds apart whenever a loaded sender's link hands several over at
+# once, and the cap then drops them. Measured (benchmarks/legit_rates.py, deterministic 20-CAV
+# runs on 2 loaded cores): 1 kHz dropped 229 genuine plans in 2 runs, 5 kHz 104 in 1 run,
+# 20 kHz 119 in 1 run; Zenoh's recovery hands most back, but 2 of the 4 runs failed (the
+# coordinator dropped recovered plans as ``out_of_order``; half the CAVs never completed).
+# docs/security.md, "Limits".
+VEHICLE_KEY_HZ: float | None = None
+
+
+def downsampling_list(run_id: str, nodes: Mapping[str, Role],
+                      hz: float) -> list[dict[str, Any]]:
+    """The router's ``downsampling`` section: puts taken in (``ingress``) on each vehicle's
+    PUBLISH keys, at most ``hz`` per key and per session (one rule per key, so each key keeps
+    its own interval, on a vehicle's link and on a link from another router alike). Replies
+    (Zenoh's recovery), queries, tokens and the other nodes' keys are not capped. Empty
+    without vehicles."""
+    keys = [k for name, role in nodes.items() if role == Role.VEHICLE
+            for k in keys_for(run_id, PUBLISH, role, name)]
+    if not keys:
+        return []
+    return [{"id": "vehicle-keys", "messages": ["put"], "flows": ["ingress"],
+             "rules": [{"key_expr": k, "freq": float(hz)} for k in keys]}]
+
+
 def _tls_link(sec: NodeSecurity, *, listen: bool) -> dict[str, Any]:
     tls: dict[str, Any] = {"root_ca_certificate": str(sec.ca_file), "enable_mtls": True,
                            "connect_private_key": str(sec.key_file),
@@ -388,7 +423,8 @@ def _tls_link(sec: NodeSecurity, *, listen: bool) -> dict[str, Any]:
 
 def router_part(materials: Materials) -> dict[str, Any]:
     """The router's fragment: usrpwd dictionary (and its own user, for links to other
-    routers), the ACL, and with TLS its listening certificate and the CA clients must use."""
+    routers), the ACL, the per-sender cap on vehicle keys if ``VEHICLE_KEY_HZ`` is set
+    (:func:`downsampling_list`), and with TLS its listening certificate and the CA clients must use."""
     check_router(materials)
     sec = materials.router
     user, password = credentials_of(sec)
@@ -396,9 +432,14 @@ def router_part(materials: Materials) -> dict[str, Any]:
         "dictionary_file": str(materials.users_file), "user": user, "password": password}}}
     if materials.tls:
         transport.update(_tls_link(sec, listen=True))
-    return {"transport": transport, "access_control": acl_dict(materials.run_id,
-                                                               materials.nodes,
-                                                               tls=materials.tls)}
+    part: dict[str, Any] = {"transport": transport,
+                            "access_control": acl_dict(materials.run_id, materials.nodes,
+                                                       tls=materials.tls)}
+    cap = [] if VEHICLE_KEY_HZ is None else downsampling_list(
+        materials.run_id, materials.nodes, VEHICLE_KEY_HZ)
+    if cap:
+        part["downsampling"] = cap
+    return part
 
 
 def client_part(sec: NodeSecurity) -> dict[str, Any]:
