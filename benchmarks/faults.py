@@ -12,7 +12,10 @@ over the in-memory bus), so a row is reproducible from its seeds:
   30 % loss (default 50 % and 70 % at 300 ms), where CAVs must stop rather than collide.
 
 ``--realtime-runs N`` adds N multi-process runs (``signalfree run --realtime X`` with
-``[[fault]]`` kills written to a scenario file), assessed from their logs.
+``[[fault]]`` kills of 1–3 CAVs at random sim times of their own trips written to a scenario
+file), assessed from their logs, and one fault-free real-time run: their reference for the
+cost (a real-time run's travel times are not a deterministic run's). ``--only-realtime``
+runs just those (no in-process rows).
 
 Columns: runs, faults injected (kills, or messages lost), violations (rear-end, lateral,
 order: the one assessment; a killed CAV is incomplete, not a violation), CAVs completed /
@@ -22,7 +25,7 @@ assumption (the safe state).
 
 Run: ``python benchmarks/faults.py [--vehicles 20] [--seed 1] [--kill-runs 50]
 [--loss 0,0.1,0.2,0.3] [--delay-ms 0,100,300] [--beyond 0.5,0.7] [--jobs 2]
-[--realtime-runs 0] [--realtime 1] [--json]``
+[--realtime-runs 0] [--realtime 1] [--only-realtime] [--json]``
 """
 
 from __future__ import annotations
@@ -82,7 +85,7 @@ def _one_realtime(job: dict) -> dict:
             lines += ["[[vehicle]]", f'vid = "{v.vid}"', f"arrival_s = {v.arrival_s!r}",
                       f"v0_mps = {v.v0_mps!r}", f'direction = "{v.direction}"',
                       f'vtype = "{v.vtype}"', ""]
-        for vid, at_s in job["kills_at_s"].items():
+        for vid, at_s in job.get("kills_at_s", {}).items():
             lines += ["[[fault]]", 'kind = "kill"', f'target = "{vid}"', f"at_s = {at_s!r}",
                       ""]
         scen.write_text("\n".join(lines))
@@ -102,7 +105,7 @@ def _one_realtime(job: dict) -> dict:
     killed = {vid for vid, ms in plans.items() if ms and ms[-1].status != "exit"}
     violations = a.verdict.violations
     # a kill scheduled after its target's exit is skipped (a warning): count those that hit
-    return {"label": "kills (real time)", "kills": len(killed), "lost": 0,
+    return {"label": job["label"], "kills": len(killed), "lost": 0,
             "violations": len(violations), "kinds": sorted({f.kind for f in violations}),
             "completed": len(a.travel), "survivors": len(sc.vehicles) - len(killed),
             "mean_tt_s": a.mean_travel_time_s, "safe_state_steps": 0, "cpu_s": 0.0,
@@ -116,8 +119,10 @@ def _kill_schedule(rng: random.Random, vids: list[str], exit_step: int) -> dict[
 
 def jobs_of(args) -> list[dict]:
     base = {"vehicles": args.vehicles, "seed": args.seed}
-    jobs = [{**base, "label": "fault-free"}]
     params, sc = _scenario(base)
+    jobs = [] if args.only_realtime else [{**base, "label": "fault-free"}]
+    if args.only_realtime:
+        args.kill_runs, args.loss, args.delay_ms, args.beyond = 0, [], [], []
     vids = [v.vid for v in sc.vehicles]
     rng = random.Random(args.seed * 7919 + 1)
     for _ in range(args.kill_runs):
@@ -133,6 +138,8 @@ def jobs_of(args) -> list[dict]:
                                  "jitter_ms": delay / 5, "seed": args.seed}})
     rt_rng = random.Random(args.seed * 104729 + 3)
     admit = {v.vid: v.admit_s for v in sc.vehicles}
+    if args.realtime_runs:
+        jobs.append({**base, "label": "fault-free (real time)", "realtime": args.realtime})
     for _ in range(args.realtime_runs):
         # a kill at a random sim time of the victim's own trip (inside the zone too: ~0–25 s)
         victims = rt_rng.sample(vids, rt_rng.randint(1, min(3, len(vids))))
@@ -143,7 +150,9 @@ def jobs_of(args) -> list[dict]:
 
 
 def table(rows: list[dict]) -> str:
-    ref = next(r["mean_tt_s"] for r in rows if r["label"] == "fault-free")
+    """One line per campaign; the cost is against the fault-free run of the same mode."""
+    refs = {label: next((r["mean_tt_s"] for r in rows if r["label"] == label), float("nan"))
+            for label in ("fault-free", "fault-free (real time)")}
     groups: dict[str, list[dict]] = {}
     for r in rows:
         groups.setdefault(r["label"], []).append(r)
@@ -152,7 +161,8 @@ def table(rows: list[dict]) -> str:
             f"{'safe steps':>10}")
     lines = [head, "-" * len(head)]
     for label, rs in groups.items():
-        kills = label.startswith("kills") or label == "fault-free"
+        kills = label.startswith(("kills", "fault-free"))
+        ref = refs["fault-free (real time)" if "(real time)" in label else "fault-free"]
         faults = sum(r["kills"] for r in rs) if kills else sum(r["lost"] for r in rs)
         tts = [r["mean_tt_s"] for r in rs if r["mean_tt_s"] is not None]
         tt = sum(tts) / len(tts) if tts else float("nan")
@@ -162,6 +172,11 @@ def table(rows: list[dict]) -> str:
             f"{sum(r['completed'] for r in rs):>5}/{sum(r['survivors'] for r in rs):<5} "
             f"{tt:>11.2f} {tt - ref:>+9.2f} {sum(r['lost'] for r in rs):>9} "
             f"{sum(r['safe_state_steps'] for r in rs):>10}")
+    rcs = sorted({r["rc"] for r in rows if r.get("rc") is not None})
+    if rcs:
+        lines.append(f"real-time runs' exit codes: {rcs}; wall per run "
+                     f"{min(r['wall_s'] for r in rows if 'wall_s' in r):.0f}–"
+                     f"{max(r['wall_s'] for r in rows if 'wall_s' in r):.0f} s")
     return "\n".join(lines)
 
 
@@ -178,6 +193,8 @@ def main() -> None:
     ap.add_argument("--realtime-runs", type=int, default=0,
                     help="multi-process real-time runs with [[fault]] kills (default 0)")
     ap.add_argument("--realtime", type=float, default=1.0, help="their speed-up (default 1)")
+    ap.add_argument("--only-realtime", action="store_true",
+                    help="only the real-time runs and their fault-free reference")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--json", action="store_true", help="also print every run as JSON")
     args = ap.parse_args()
