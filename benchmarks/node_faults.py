@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import random
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -30,7 +32,9 @@ from pathlib import Path
 from signalfree.common.processes import descendants, process_running
 
 
-def orphans(vehicles: int, folder: Path, min_processes: int = 5) -> dict:
+def orphans(vehicles: int, folder: Path, min_processes: int = 5, delay_s: float = 0.0) -> dict:
+    """Kill -9 the launcher ``delay_s`` [s wall] after its run has ``min_processes``
+    processes; the wall time until each process of the run (those alive at the kill) is gone."""
     launcher = subprocess.Popen(
         [sys.executable, "-m", "signalfree.launch.cli", "run", "--vehicles", str(vehicles),
          "--realtime", "1", "--out", str(folder / "orphans.mcap"), "--overwrite",
@@ -39,8 +43,16 @@ def orphans(vehicles: int, folder: Path, min_processes: int = 5) -> dict:
     cap = time.monotonic() + 120
     while len(descendants(launcher.pid)) < min_processes and time.monotonic() < cap:
         time.sleep(0.02)
+    time.sleep(delay_s)  # a random moment of the run
+    if launcher.poll() is not None:
+        return {"processes": 0, "gone_s": 0.0, "left": [], "slowest": None,
+                "nodes_gone_s": 0.0, "ended_first": True}
     nodes = descendants(launcher.pid)
     roles = {p: _role(p, launcher.pid) for p in nodes}
+    server = [p for p, r in roles.items() if r == "fork server"]
+    children = sorted(p for p in nodes if server and _ppid(p) == server[0])
+    if children and roles.get(children[0], "").startswith("node"):
+        roles[children[0]] = f"recorder? (the first node, pid {children[0]})"
     os.kill(launcher.pid, signal.SIGKILL)
     t0 = time.monotonic()
     launcher.wait()
@@ -58,7 +70,14 @@ def orphans(vehicles: int, folder: Path, min_processes: int = 5) -> dict:
     slowest = max(last, key=last.get) if last else None
     nodes_s = max((t for p, t in last.items() if roles[p] != "resource tracker"), default=0.0)
     return {"processes": len(nodes), "gone_s": max(last.values(), default=0.0), "left": left,
-            "slowest": roles.get(slowest), "nodes_gone_s": nodes_s}
+            "slowest": roles.get(slowest), "nodes_gone_s": nodes_s, "ended_first": False}
+
+
+def _ppid(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError):
+        return None
 
 
 def _role(pid: int, launcher: int) -> str:
@@ -138,6 +157,8 @@ def main() -> None:
     ap.add_argument("--orphan-runs", type=int, default=3)
     ap.add_argument("--orphan-min", type=int, default=5,
                     help="kill the launcher once its run has this many processes")
+    ap.add_argument("--orphan-delay-max", type=float, default=0.0,
+                    help="kill the launcher a seeded random 0..S s [wall] after that (default 0)")
     ap.add_argument("--only-orphans", action="store_true")
     ap.add_argument("--skip-realtime", action="store_true")
     args = ap.parse_args()
@@ -148,12 +169,23 @@ def main() -> None:
     sc = generate(args.vehicles, 700, args.seed, "mixed", params.road, params.body)
     with tempfile.TemporaryDirectory(prefix="signalfree-node-faults-") as tmp:
         folder = Path(tmp)
+        rng = random.Random(args.seed * 31 + 7)
+        gone = []
         for i in range(args.orphan_runs):
-            r = orphans(args.vehicles, folder, args.orphan_min)
-            print(f"orphans #{i + 1}: {r['processes']} processes of the run, the last gone "
+            delay = rng.uniform(0.0, args.orphan_delay_max)
+            r = orphans(args.vehicles, folder, args.orphan_min, delay)
+            if r["ended_first"]:
+                print(f"orphans #{i + 1}: the run ended before the kill at +{delay:.2f} s")
+                continue
+            gone.append(r["gone_s"])
+            print(f"(+{delay:.2f} s) "f"orphans #{i + 1}: {r['processes']} processes of the run, the last gone "
                   f"{r['gone_s']:.3f} s after kill -9 of the launcher (the last: {r['slowest']}; "
                   f"the nodes and the fork server: {r['nodes_gone_s']:.3f} s); left: "
-                  f"{r['left']}")
+                  f"{r['left']}", flush=True)
+        if gone:
+            print(f"orphans: {len(gone)} launcher kills, the last process of the run gone after "
+                  f"{min(gone):.3f}–{max(gone):.3f} s (median "
+                  f"{statistics.median(gone):.3f} s); {sum(g > 2.0 for g in gone)} above 2 s")
         modes = [] if args.only_orphans else [None] if args.skip_realtime else [None, 1.0]
         for realtime in modes:
             r = coordinator(sc, params, args.at, folder, realtime)
