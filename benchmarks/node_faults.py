@@ -4,16 +4,19 @@
   recorder, the coordinator and some agents are up; the wall time until the last process of
   the run is gone (the bound is 2 s), per repetition, and which one it was (multiprocessing's
   resource tracker exits on the end of its pipe, the others on their parent-death signal).
-- ``coordinator, deterministic``: the scenario with and without a coordinator kill (and
-  restart) at ``--at`` s of the run's sim time: the outage (crash seen → the restarted one
-  ready), whether the applied states are bit-identical, the largest extra exit time of a CAV
-  [s sim] (the wait beyond the outage), violations and CAVs completed.
-- ``coordinator, real time``: the same at ``--realtime 1``: the largest extra exit time
-  against a fault-free real-time run [s, which is wall time at 1x], violations, CAVs
-  completed, the ``safe_state`` and ``coordinator_lost`` events.
+- node kills, deterministic: the scenario with and without a kill -9 (and restart) of each
+  of ``--targets`` (coordinator, router, recorder; one run each) at ``--at`` s of the run's
+  sim time: the outage (crash seen → the restarted node ready; a router's time down), whether
+  the applied states are bit-identical to the fault-free run's, the largest extra exit time
+  of a CAV [s sim] (the wait beyond the outage), violations, CAVs completed, and what the log
+  lacks (the summary's ``log_lacks``).
+- the same at ``--realtime 1``, against a fault-free real-time run: the largest extra exit
+  time [s, which is wall time at 1x] and that less the outage; and the ``safe_state``,
+  ``coordinator_lost`` and ``rejoined`` events. One table of every row at the end.
 
 Run: ``python benchmarks/node_faults.py [--vehicles 8] [--seed 1] [--at 6] [--orphan-runs 3]
-[--orphan-min 5] [--only-orphans] [--skip-realtime]``
+[--orphan-min 5] [--orphan-delay-max 0] [--only-orphans] [--skip-realtime]
+[--targets coordinator,router,recorder]``
 """
 
 from __future__ import annotations
@@ -125,28 +128,62 @@ def _log(path: Path) -> tuple[dict, dict]:
     return {v: sorted(x) for v, x in plans.items()}, events
 
 
-def coordinator(sc, params, at_s: float, folder: Path, realtime=None) -> dict:
+def node_fault(sc, params, target: str, at_s: float, folder: Path, realtime=None,
+               free: dict | None = None) -> dict:
+    """One run with ``target`` (coordinator, recorder, router) killed -9 at the run's sim time
+    ``at_s`` and restarted, against the fault-free run ``free`` of the same mode (its applied
+    states; run here if not given, returned in ``free``)."""
     from signalfree.launch.faults import Fault
 
-    tag = "rt" if realtime else "det"
-    free_summary, _ = _run(sc, params, folder / f"free-{tag}.mcap", realtime=realtime)
-    summary, code = _run(sc, params, folder / f"kill-{tag}.mcap",
-                         [Fault("kill", "coordinator", at_s, True)], realtime)
-    free, _ = _log(folder / f"free-{tag}.mcap")
-    hit, events = _log(folder / f"kill-{tag}.mcap")
+    tag = ("rt" if realtime else "det")
+    if free is None:
+        free_summary, free_code = _run(sc, params, folder / f"free-{tag}.mcap",
+                                       realtime=realtime)
+        free = {"plans": _log(folder / f"free-{tag}.mcap")[0], "code": free_code,
+                "violations": len(free_summary["safety"]["violations"])}
+    summary, code = _run(sc, params, folder / f"{target}-{tag}.mcap",
+                         [Fault("kill", target, at_s, True)], realtime)
+    hit, events = _log(folder / f"{target}-{tag}.mcap")
     exit_t = {v: ps[-1][1] for v, ps in hit.items() if ps[-1][8] == "exit"}
-    free_t = {v: ps[-1][1] for v, ps in free.items() if ps[-1][8] == "exit"}
+    free_t = {v: ps[-1][1] for v, ps in free["plans"].items() if ps[-1][8] == "exit"}
     extra = [exit_t[v] - free_t[v] for v in exit_t if v in free_t]
-    restarts = summary["run"]["restarts"]
-    return {"mode": "real time" if realtime else "deterministic", "code": code,
-            "outage_s": [round(r["restarted_wall_s"] - r["crash_wall_s"], 3) for r in restarts],
-            "identical": hit == free, "max_extra_exit_s": max(extra, default=None),
+    if target == "router":
+        outage = [f["down_wall_s"] for f in summary["run"]["node_faults"] if f.get("killed")]
+    else:
+        outage = [r["restarted_wall_s"] - r["crash_wall_s"] for r in summary["run"]["restarts"]]
+    longest = max(extra, default=None)
+    return {"target": target, "mode": "real time" if realtime else "deterministic",
+            "code": code, "outage_s": [round(o, 3) for o in outage],
+            "identical": hit == free["plans"], "max_extra_exit_s": longest,
+            # the wait beyond the outage: the longest extra exit time less the outage (sim s
+            # = wall s at --realtime 1; deterministic: the outage costs no sim time)
+            "beyond_outage_s": (None if longest is None else
+                                max(0.0, longest - (sum(outage) if realtime else 0.0))),
             "violations": len(summary["safety"]["violations"]),
             "completed": summary["completed"], "vehicles": len(sc.vehicles),
-            "free_violations": len(free_summary["safety"]["violations"]),
+            "log_lacks": summary["log_lacks"], "log_parts": summary.get("log_parts"),
+            "free_violations": free["violations"], "free": free,
             "safe_state": events.get("safe_state", 0),
             "coordinator_lost": events.get("coordinator_lost", 0),
             "rejoined": events.get("rejoined", 0)}
+
+
+def node_table(rows: list[dict]) -> str:
+    head = (f"{'fault (kill -9, restart)':<26} {'mode':<13} {'rc':>2} {'outage [s wall]':>15} "
+            f"{'identical':>9} {'extra exit [s]':>14} {'beyond outage [s]':>17} "
+            f"{'violations':>10} {'completed':>9}  log lacks")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        extra = "-" if r["max_extra_exit_s"] is None else f"{r['max_extra_exit_s']:+.3f}"
+        beyond = "-" if r["beyond_outage_s"] is None else f"{r['beyond_outage_s']:.3f}"
+        lacks = sum(r["log_lacks"].values())
+        lines.append(
+            f"{r['target']:<26} {r['mode']:<13} {r['code']:>2} "
+            f"{','.join(f'{o:.2f}' for o in r['outage_s']) or '-':>15} "
+            f"{str(r['identical']):>9} {extra:>14} {beyond:>17} {r['violations']:>10} "
+            f"{r['completed']:>4}/{r['vehicles']:<4}  "
+            f"{'nothing' if not lacks else f'{lacks} msgs ' + str(r['log_lacks'])}")
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -161,6 +198,9 @@ def main() -> None:
                     help="kill the launcher a seeded random 0..S s [wall] after that (default 0)")
     ap.add_argument("--only-orphans", action="store_true")
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--targets", type=lambda t: t.split(","),
+                    default=["coordinator", "router", "recorder"],
+                    help="the nodes killed, one run each (default coordinator,router,recorder)")
     args = ap.parse_args()
     from signalfree.common.params import Params
     from signalfree.common.scenario import generate
@@ -187,16 +227,20 @@ def main() -> None:
                   f"{min(gone):.3f}–{max(gone):.3f} s (median "
                   f"{statistics.median(gone):.3f} s); {sum(g > 2.0 for g in gone)} above 2 s")
         modes = [] if args.only_orphans else [None] if args.skip_realtime else [None, 1.0]
+        rows = []
         for realtime in modes:
-            r = coordinator(sc, params, args.at, folder, realtime)
-            print(f"coordinator kill at {args.at:g} s, {r['mode']}: exit code {r['code']}, "
-                  f"outage {r['outage_s']} s wall, bit-identical {r['identical']}, largest "
-                  f"extra exit time {r['max_extra_exit_s']} s, violations {r['violations']} "
-                  f"(fault-free {r['free_violations']}), completed "
-                  f"{r['completed']}/{r['vehicles']}, events: coordinator_lost "
-                  f"{r['coordinator_lost']}, rejoined {r['rejoined']}, safe_state "
-                  f"{r['safe_state']}")
-
+            free = None
+            for target in args.targets:
+                r = node_fault(sc, params, target, args.at, folder, realtime, free)
+                free = r["free"]
+                rows.append(r)
+                print(f"{target} kill at {args.at:g} s, {r['mode']}: exit code {r['code']}, "
+                      f"events: coordinator_lost {r['coordinator_lost']}, rejoined "
+                      f"{r['rejoined']}, safe_state {r['safe_state']}; log parts "
+                      f"{r['log_parts']}; fault-free run: exit code {free['code']}, "
+                      f"violations {free['violations']}", flush=True)
+        if rows:
+            print(node_table(rows))
 
 if __name__ == "__main__":
     main()

@@ -12,7 +12,9 @@ launcher has seen) reaches its ``at_s``: at the very plan that makes it so, by a
 plan and liveliness change. A second fault on a node waits until the node has been restarted
 after the first (its new process's token notifies ``cond``). :meth:`NodeFaults.inject` is one
 step of it (what is due now), for tests without threads. ``injected`` lists what was done
-(the summary's ``run.node_faults``).
+(the summary's ``run.node_faults``). A router crashed with ``restart = false`` is a node given
+up: :attr:`NodeFaults.failure` is then the one line that says so, and ``on_failure`` is called
+(the launcher ends the run with exit code 3, as for a coordinator or a recorder given up).
 
 Use (as ``launch/run.py`` does)::
 
@@ -22,6 +24,7 @@ Use (as ``launch/run.py`` does)::
     ...                        # the run
     faults.stop()
     faults.injected            # [{"target", "at_s", "run_s", "killed", ...}, ...]
+    faults.failure             # None, or why the run must end (a router closed for good)
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ class NodeFaults:
     router ``router_index``, the hub by default); ``now_s()``: the run's sim time [s]."""
 
     def __init__(self, faults, nodes: Mapping, mesh, now_s: Callable[[], float], *,
-                 router_index: int = 0) -> None:
+                 router_index: int = 0, on_failure: Callable[[], None] | None = None) -> None:
         self._pending = sorted((f for f in faults if f.on_node), key=lambda f: f.at_s)
         for f in self._pending:
             if f.target != ROUTER and f.target not in nodes:
@@ -53,6 +56,8 @@ class NodeFaults:
         self._router_index = router_index
         self._killed: dict[str, int] = {}  # node -> the attempt (process number) last killed
         self.injected: list[dict] = []
+        self.failure: str | None = None  # a router closed for good: why the run must end
+        self._on_failure = on_failure
         self._stop = threading.Event()
         self._cond: threading.Condition | None = None
         self._thread: threading.Thread | None = None
@@ -129,4 +134,10 @@ class NodeFaults:
         log.warning("fault: the router %d crashes at run time %.3f s%s", self._router_index,
                     fault.at_s, "" if fault.restart else " for good")
         down_s = self._mesh.restart(self._router_index, reopen=fault.restart)
+        if not fault.restart:
+            self.failure = (f"the router {self._router_index} crashed and may not be restarted "
+                            "(restart = false): the CAVs are left in their safe state")
+            log.error("%s", self.failure)
+            if self._on_failure is not None:
+                self._on_failure()
         return {"killed": True, "restarted": fault.restart, "down_wall_s": down_s}

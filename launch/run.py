@@ -595,7 +595,7 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                          realtime=config.realtime, wall_epoch_s=epoch)
             watch.on_stamp = supervisor.observe
             node_faults = NodeFaults(config.faults, {n.name: n for n in nodes}, mesh,
-                                     now_s=watch.run_time_s)
+                                     now_s=watch.run_time_s, on_failure=supervisor.poke)
             node_faults.start(watch.cond)
             node_keys = {keys.coordinator_alive(), keys.recorder_alive()}
             watch.on_gone = lambda key: supervisor.poke() if key in node_keys else None
@@ -608,7 +608,8 @@ def main(config: RunConfig) -> tuple[dict, int]:
                         watch, recorder, config.out, n,
                         config.kill_recorder_at_plans, config.timeout_s)))
             hung, gave_up = _supervise_agents(supervisor, watch, progress, config.timeout_s,
-                                              config.observer, nodes)
+                                              config.observer, nodes,
+                                              lambda: node_faults.failure)
             coordinator.stop()
             if killer is not None:
                 killer.join(config.timeout_s)
@@ -714,12 +715,14 @@ def _agent_endpoints(mesh, scenario) -> dict[str, str]:
     order over the routers other than the hub (``mesh.agent_router``)."""
     return {v.vid: mesh.agent_endpoint(i) for i, v in enumerate(scenario.vehicles)}
 def _supervise_agents(supervisor, watch: _Watch, progress, timeout_s: float,
-                      observer=None, nodes=()) -> tuple[list[str], str | None]:
+                      observer=None, nodes=(),
+                      failure=lambda: None) -> tuple[list[str], str | None]:
     """Start and reap the agents (``launch/supervisor.py``) and supervise the nodes
     (``launch/node_supervisor.py``; the scenario's node faults come from
     ``launch/node_faults.py``'s thread) until every CAV is done, a node has crashed for good,
-    or ``timeout_s`` [s wall] has passed. Returns the vids still running then and the line
-    that says why a node was given up (None if none was). Woken when a start may be due, a
+    a router was closed for good (``failure()``: why, else None), or ``timeout_s`` [s wall]
+    has passed. Returns the vids still running then and the line that says why a node was
+    given up (None if none was). Woken when a start may be due, a
     CAV has left or a node's token went, with the supervisor's own poll interval as a safety
     net."""
     deadline = time.monotonic() + timeout_s
@@ -729,6 +732,8 @@ def _supervise_agents(supervisor, watch: _Watch, progress, timeout_s: float,
             node.poll()
             if node.gave_up:
                 return sorted(supervisor.running()), node.reason
+        if failure() is not None:
+            return sorted(supervisor.running()), failure()
         supervisor.start_due()
         supervisor.reap()
         if observer is not None:

@@ -80,6 +80,20 @@ def test_the_third_recorder_crash_ends_the_run_with_exit_code_3(tmp_path):
     assert summary["log_parts"] == 3
 
 
+def test_a_router_crashed_for_good_ends_the_run_with_exit_code_3(tmp_path):
+    # restart = false: the hub closes once the run's sim time reaches 3 s and stays closed;
+    # the launcher ends the run (it does not wait for CAVs that cannot be served)
+    out, summary, code = run(tmp_path, "router", [Fault("kill", "router", 3.0, False)])
+    assert code == 3
+    failure = summary["run"]["node_failure"]
+    assert failure.startswith("the router 0 crashed and may not be restarted"), failure
+    assert summary["run"]["router_restarts"] == 0
+    [fault] = summary["run"]["node_faults"]
+    assert fault["target"] == "router" and fault["killed"] and not fault["restarted"]
+    assert summary["completed"] < N  # the run ended before every CAV was done
+    assert summary["safety"]["ok"], summary["safety"]["violations"]
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG, /proc")
 def test_a_killed_launcher_leaves_no_process_of_its_run(tmp_path):
     launcher = subprocess.Popen(
