@@ -72,8 +72,13 @@ def orphans(vehicles: int, folder: Path, min_processes: int = 5, delay_s: float 
         os.kill(p, signal.SIGKILL)
     slowest = max(last, key=last.get) if last else None
     nodes_s = max((t for p, t in last.items() if roles[p] != "resource tracker"), default=0.0)
+    recorder_s = max((t for p, t in last.items() if roles[p].startswith("recorder")),
+                     default=None)
+    slow_node = max((p for p in last if roles[p] != "resource tracker"), key=last.get,
+                    default=None)
     return {"processes": len(nodes), "gone_s": max(last.values(), default=0.0), "left": left,
-            "slowest": roles.get(slowest), "nodes_gone_s": nodes_s, "ended_first": False}
+            "slowest": roles.get(slowest), "nodes_gone_s": nodes_s, "ended_first": False,
+            "recorder_gone_s": recorder_s, "slowest_node": roles.get(slow_node)}
 
 
 def _ppid(pid: int) -> int | None:
@@ -220,7 +225,8 @@ def main() -> None:
             gone.append(r["gone_s"])
             print(f"(+{delay:.2f} s) "f"orphans #{i + 1}: {r['processes']} processes of the run, the last gone "
                   f"{r['gone_s']:.3f} s after kill -9 of the launcher (the last: {r['slowest']}; "
-                  f"the nodes and the fork server: {r['nodes_gone_s']:.3f} s); left: "
+                  f"the nodes and the fork server: {r['nodes_gone_s']:.3f} s, the last of them: "
+                  f"{r['slowest_node']}; the recorder: {r['recorder_gone_s']} s); left: "
                   f"{r['left']}", flush=True)
         if gone:
             print(f"orphans: {len(gone)} launcher kills, the last process of the run gone after "

@@ -649,9 +649,11 @@ def main(config: RunConfig) -> tuple[dict, int]:
                 progress.close()
             if supervisor is not None:  # agents still running after an error or the timeout
                 procs.update(supervisor.running())
+            # a router closed for good: a node's close would wait for it (ZenohBus._drain)
+            router_lost = node_faults is not None and node_faults.failure is not None
             for name, p in procs.items():
                 if p.is_alive() and name != "recorder":
-                    p.terminate()
+                    p.kill() if router_lost else p.terminate()
             for p in procs.values():
                 p.join(10.0)
                 if p.is_alive():

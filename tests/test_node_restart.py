@@ -81,9 +81,9 @@ def test_the_third_recorder_crash_ends_the_run_with_exit_code_3(tmp_path):
 
 
 def test_a_router_crashed_for_good_ends_the_run_with_exit_code_3(tmp_path):
-    # restart = false: the hub closes once the run's sim time reaches 3 s and stays closed;
+    # restart = false: the hub closes once the run's sim time reaches 1 s and stays closed;
     # the launcher ends the run (it does not wait for CAVs that cannot be served)
-    out, summary, code = run(tmp_path, "router", [Fault("kill", "router", 3.0, False)])
+    out, summary, code = run(tmp_path, "router", [Fault("kill", "router", 1.0, False)])
     assert code == 3
     failure = summary["run"]["node_failure"]
     assert failure.startswith("the router 0 crashed and may not be restarted"), failure
