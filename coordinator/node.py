@@ -496,12 +496,16 @@ class Coordinator:
         self._release_held()
 
     def _release_held(self) -> None:
-        """Process the announcements held during the rebuild, in receipt order."""
+        """Process the announcements held during the rebuild in admission-time order (receipt
+        order among equal times): they arrive all at once when the coordinator comes back, in
+        any order, and a CAV taken before one admitted earlier in its lane would be ordered
+        before a car that is already ahead of it."""
         with self._lock:
             held, self._held_announces = self._held_announces, []
             held = [(k, p) for k, p in held if not self._book.rejoined(vid_of(k) or "")]
-        for key, payload in held:
-            self._announce(key, AnnounceMessage.decode(payload))
+        announces = [(key, AnnounceMessage.decode(payload)) for key, payload in held]
+        for key, msg in sorted(announces, key=lambda km: km[1].t):  # a stable sort
+            self._announce(key, msg)
 
     def _on_alive(self, key: str) -> None:
         vid = vid_of(key)

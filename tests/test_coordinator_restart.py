@@ -74,3 +74,27 @@ def test_the_rebuild_stops_waiting_for_a_cav_that_never_rejoins():
         assert timers.fire_due() == 1  # the rebuild timeout: go on without v1
         assert v2.assign is not None
         new.close()
+
+
+def test_announcements_held_in_the_rebuild_are_ordered_by_admission_time_not_receipt():
+    # real time: after a restart the CAVs that were waiting for the coordinator all announce
+    # at once, in any order; a later CAV taken first would be ordered before one that is
+    # already at the zone ahead of it in its lane (a rear-end at the entry, measured in a
+    # 20-CAV --realtime 1 coordinator restart)
+    with InMemoryBus() as bus:
+        old = Coordinator(bus, RUN)
+        old.start()
+        v1 = Agent(bus, "v1", "N", 0.0).go()
+        old.close()
+        timers = FakeTimers()
+        new = Coordinator(bus, RUN, restarted=True, timer=timers)
+        new.start()
+        late = Agent(bus, "v3", "N", 2.0).go()  # received first, admitted last
+        early = Agent(bus, "v2", "N", 1.0).go()
+        assert late.assign is None and early.assign is None  # held: v1 has not rejoined
+        for part in rejoin_parts(v1, [v1.plan(0)], {}):
+            bus.publish(KEYS.rejoin("v1"), part)
+        assert timers.fire_due() == 1  # the rebuild ends (the new CAVs never rejoin)
+        assert (early.assign.order, early.assign.leader) == (2, "v1")
+        assert (late.assign.order, late.assign.leader) == (3, "v2")
+        new.close()
