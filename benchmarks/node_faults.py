@@ -15,7 +15,7 @@
   ``coordinator_lost`` and ``rejoined`` events. One table of every row at the end.
 
 Run: ``python benchmarks/node_faults.py [--vehicles 8] [--seed 1] [--at 6] [--orphan-runs 3]
-[--orphan-min 5] [--orphan-delay-max 0] [--only-orphans] [--skip-realtime]
+[--orphan-min 5] [--orphan-delay-max 0] [--only-orphans] [--skip-realtime | --only-realtime]
 [--targets coordinator,router,recorder]``
 """
 
@@ -203,6 +203,8 @@ def main() -> None:
                     help="kill the launcher a seeded random 0..S s [wall] after that (default 0)")
     ap.add_argument("--only-orphans", action="store_true")
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--only-realtime", action="store_true",
+                    help="the node kills in real time only (no deterministic rows)")
     ap.add_argument("--targets", type=lambda t: t.split(","),
                     default=["coordinator", "router", "recorder"],
                     help="the nodes killed, one run each (default coordinator,router,recorder)")
@@ -232,7 +234,8 @@ def main() -> None:
             print(f"orphans: {len(gone)} launcher kills, the last process of the run gone after "
                   f"{min(gone):.3f}–{max(gone):.3f} s (median "
                   f"{statistics.median(gone):.3f} s); {sum(g > 2.0 for g in gone)} above 2 s")
-        modes = [] if args.only_orphans else [None] if args.skip_realtime else [None, 1.0]
+        modes = ([] if args.only_orphans else [None] if args.skip_realtime
+                 else [1.0] if args.only_realtime else [None, 1.0])
         rows = []
         for realtime in modes:
             free = None
