@@ -180,6 +180,20 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+class _Serial:
+    """``pool.map`` in this process, lazily (rows print as they are done)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    @staticmethod
+    def map(fn, items):
+        return map(fn, items)
+
+
 def main() -> None:
     floats = lambda s: [float(x) for x in s.split(",") if x]  # noqa: E731
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -200,15 +214,13 @@ def main() -> None:
     args = ap.parse_args()
     jobs = jobs_of(args)
     t0 = time.perf_counter()
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            rows = list(pool.map(_one, jobs))
-    else:
-        rows = [_one(j) for j in jobs]
-    if args.json:
-        for r, j in zip(rows, jobs):
-            print(json.dumps({**r, "kills_at": j.get("kills") or j.get("kills_at_s"),
-                              "network": j.get("network")}))
+    rows = []
+    with ProcessPoolExecutor(args.jobs) if args.jobs > 1 else _Serial() as pool:
+        for r, j in zip(pool.map(_one, jobs), jobs):  # each row as it is done
+            rows.append(r)
+            if args.json:
+                print(json.dumps({**r, "kills_at": j.get("kills") or j.get("kills_at_s"),
+                                  "network": j.get("network")}), flush=True)
     print(table(rows))
     print(f"{len(rows)} runs, {time.perf_counter() - t0:.0f} s wall, "
           f"{sum(r['cpu_s'] for r in rows):.0f} s CPU")
