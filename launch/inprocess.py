@@ -46,6 +46,43 @@ class InProcessResult:
     channel_counts: dict = field(default_factory=dict)  # vid -> {"delivered", "lost"}
 
 
+class MpcPool:
+    """Built MPCs kept between in-process runs of one parameter set, renewed for each trip.
+
+    Building a vehicle's MPC (cvxpy's canonicalisation) is 40–80 ms, about a quarter of a
+    20-CAV study run's CPU; a run that takes its MPCs from a pool gets them renewed
+    (``LocalMpc.renew``: bit for bit a new one) and hands them back at its end. Only the
+    parameter set of the latest run is kept (its weights are constants of the problem).
+
+    Use::
+
+        pool = MpcPool()
+        run_inprocess(scenario, params, mpc_pool=pool)   # builds 20 MPCs
+        run_inprocess(other, params, mpc_pool=pool)      # reuses them
+    """
+
+    def __init__(self) -> None:
+        self._params: Params | None = None
+        self._free: dict[str, list[LocalMpc]] = {}
+        self.built = self.reused = 0
+
+    def take(self, vtype: str, params: Params) -> LocalMpc:
+        if params != self._params:
+            self._params, self._free = params, {}
+        free = self._free.get(vtype)
+        if free:
+            mpc = free.pop()
+            mpc.renew()
+            self.reused += 1
+            return mpc
+        self.built += 1
+        return LocalMpc(vtype, params)
+
+    def give(self, mpc: LocalMpc) -> None:
+        if mpc.p == self._params:
+            self._free.setdefault(mpc.vtype, []).append(mpc)
+
+
 def agent_specs(scenario: Scenario) -> list[AgentSpec]:
     return [AgentSpec.of(scenario, v.vid) for v in scenario.vehicles]
 
@@ -54,7 +91,8 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
                   record_path: str | None = None, metadata: dict | None = None,
                   progress=None, order: str | OrderPolicy = DEFAULT_ORDER,
                   network: ChannelParams | None = None,
-                  kills: Mapping[str, int] | None = None) -> InProcessResult:
+                  kills: Mapping[str, int] | None = None,
+                  mpc_pool: MpcPool | None = None) -> InProcessResult:
     """Run ``scenario`` to the end. ``order``: the crossing-order policy, a name of
     ``ORDER_POLICIES`` or an ``OrderPolicy``. ``network``: the channel on every CAV's relayed
     plans (sim time; None: perfect). ``kills``: vid -> k; that agent stops (publishes nothing
@@ -92,7 +130,8 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
         agents = []
         for spec in agent_specs(scenario):
             # One MPC per vehicle, as in the distributed run (its warm state is its own).
-            mpc = LocalMpc(spec.vtype, params)
+            mpc = (LocalMpc(spec.vtype, params) if mpc_pool is None
+                   else mpc_pool.take(spec.vtype, params))
             mpcs[spec.vid] = mpc
             agents.append(AgentCore(channel_for(bus.node(spec.vid), keys, spec.vid, network),
                                     keys, spec, params, mpc=mpc, pid=0))
@@ -127,6 +166,9 @@ def run_inprocess(scenario: Scenario, params: Params, *, run_id: str = "inproc",
         result.denied = dict(bus.denied)
         result.ordering = coordinator.ordering_stats()
         coordinator.close()
+        if mpc_pool is not None:
+            for mpc in mpcs.values():
+                mpc_pool.give(mpc)
         if recorder is not None:
             recorder.stop()
             writer.close()

@@ -60,6 +60,7 @@ class ClarabelPath:
         const_col = prog.param_id_to_col[CONSTANT_ID]
         self.pvec = np.zeros(prog.total_param_size + 1)
         self.pvec[const_col] = 1.0
+        self._const_col = const_col
         self._slices = {pid: slice(col, col + prog.param_id_to_size[pid])
                         for pid, col in prog.param_id_to_col.items() if pid != CONSTANT_ID}
 
@@ -108,6 +109,14 @@ class ClarabelPath:
                 rows.append(idx + sl.start)
                 start += idx.size
         self._update_map = self._map[np.concatenate(rows)] if rows else None
+
+    def reset(self) -> None:
+        """Forget the solver and every parameter value: the next solve is what a new path's
+        first would be (a new Clarabel solver on the data then written)."""
+        self.solver = None
+        const = self.pvec[self._const_col]
+        self.pvec[:] = 0.0
+        self.pvec[self._const_col] = const
 
     def put(self, param: cp.Parameter, value) -> None:
         """Write one Parameter's value (cvxpy's column-major flattening) into ``pvec``."""

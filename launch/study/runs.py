@@ -46,15 +46,23 @@ MAX_TASKS_PER_CHILD = 8  # a fresh worker now and then: cvxpy caches grow with e
 Outcome = tuple[RunTask, dict[str, Any] | None, str | None]  # (task, record, error)
 
 
+_MPC_POOL: Any = None  # this process's inprocess.MpcPool: consecutive runs of one parameter
+# set (the seeds of a W1) reuse its MPCs instead of building 20 again
+
+
 def compute_run(task: RunTask) -> dict[str, Any]:
     """Run ``task`` in this process and return its run record (heavy imports here)."""
+    global _MPC_POOL
     from signalfree.common.scenario import generate
-    from signalfree.launch.inprocess import run_inprocess
+    from signalfree.launch.inprocess import MpcPool, run_inprocess
 
+    if _MPC_POOL is None:
+        _MPC_POOL = MpcPool()
     params = Params.from_dict(task.params)
     scenario = generate(task.n, task.rate, task.seed, task.fleet, params.road, params.body)
     wall0, cpu0 = time.perf_counter(), time.process_time()
-    result = run_inprocess(scenario, params, run_id=f"study-{task.key[:12]}")
+    result = run_inprocess(scenario, params, run_id=f"study-{task.key[:12]}",
+                           mpc_pool=_MPC_POOL)
     cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
     vehicles, stats = assess_run(scenario, result.plans, params)
     stats.update(cpu_s=cpu_s, wall_s=wall_s)
