@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from signalfree.common.fits import soc_rate_fit
+from signalfree.common.fits import soc_rate, soc_rate_fit
 from signalfree.common.params import Params
 
 
@@ -51,6 +51,16 @@ def shev_a_soc_per_j(params: Params) -> float:
     sh = params.shev
     return soc_rate_fit(sh.battery_voc_v, sh.battery_resistance_ohm, sh.battery_capacity_as,
                         sh.ss_power_min_w, sh.ss_power_max_w).a_soc_per_j
+
+
+def shev_charge_rate_per_j(params: Params) -> float:
+    """SOC the pack gains per J stored at its charging limit P_SS,min, by eq. 13 [1/J, < 0
+    like a_SOC]: 8 % below |a_SOC| for the default pack, the fit's charging bias (the
+    charge-sustaining term counts charge at this rate, docs/models.md §8)."""
+    sh = params.shev
+    p = sh.ss_power_min_w
+    return float(soc_rate(sh.battery_voc_v, sh.battery_resistance_ohm, sh.battery_capacity_as,
+                          p)) / p
 
 
 def continuous_model(vtype: str, params: Params) -> LinearModel:

@@ -203,10 +203,11 @@ class Weights:
     soc_reference: str = "trip"
     elec_per_kj: float = 0.0225  # W3 for the BEV: 1 g of fuel ≈ 44 kJ of battery energy
     # [chosen] charge-sustaining terminal term of the sHEV [per unit SOC]: 0 (default) is off;
-    # > 0 adds soc_terminal · max(0, SOC_0 − SOC(end)), where "end" is the exit L+S once the
-    # horizon reaches it and the horizon's end before: an exact penalty that acts as the
-    # terminal constraint SOC(end) ≥ SOC_0 when it is above the fuel value of charge
-    # (α_PS/|a_SOC| ≈ 303 g per unit SOC); docs/models.md §8
+    # > 0 adds soc_terminal · max(0, SOC_0 − SOC(end) − the kinetic energy above the exit's as
+    # charge), where "end" is the exit L+S once the horizon reaches it and the horizon's end
+    # before, and charge counts at the pack's rate at its charging limit: an exact penalty that
+    # acts as the terminal constraint SOC(end) ≥ SOC_0 when it is above the fuel value of
+    # charge (α_PS/|a_SOC| ≈ 303 g per unit SOC); docs/models.md §8
     soc_terminal: float = 0.0
 
     def __post_init__(self) -> None:

@@ -217,6 +217,25 @@ def test_terminal_soc_term_makes_the_shev_trip_charge_sustaining():
     assert abs(terminal) < 0.2 * quadratic
 
 
+def test_terminal_soc_term_holds_a_slow_start_on_the_battery_to_the_exit():
+    # From 3.5 m/s at a low time weight the W4 square lets the start draw 0.012 of SOC; the
+    # terminal row counts the kinetic energy above the exit's as charge and charge at the
+    # pack's rate at its charging limit (docs/models.md §8), so the trip ends at SOC_0
+    p = P.replace(weights={"soc_terminal": 3000.0, "time_per_s": 0.3})
+    end = run_solo("shev", 3.5, p).soc_end
+    assert abs(end - P.shev.soc_initial) < 1e-4
+    assert P.shev.soc_initial - run_solo("shev", 3.5, p.replace(
+        weights={"soc_terminal": 0.0})).soc_end > 1e-2
+
+
+def test_the_charge_rate_at_the_charging_limit_is_below_the_fits():
+    from signalfree.common.models import shev_a_soc_per_j, shev_charge_rate_per_j
+
+    a_fit, a_ch = shev_a_soc_per_j(P), shev_charge_rate_per_j(P)
+    assert a_ch < 0 and a_fit < 0
+    assert abs(a_ch) / abs(a_fit) == pytest.approx(0.925, abs=2e-3)  # the fit's 8 % bias
+
+
 @pytest.mark.parametrize("vtype", ["shev", "cv", "bev"])
 def test_time_bounds_on_the_relaxed_time_are_met_by_inflating_zeta(vtype):
     # solver.time_bounds = "relaxed" (the paper as printed): a bound that asks for a wait is

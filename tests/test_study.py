@@ -118,16 +118,14 @@ def test_quick_report_writes_the_claims_table_and_figures(first):
 
 @pytest.mark.slow
 def test_every_number_of_the_claims_table_comes_from_study_json(first):
-    from signalfree.launch.analysis.prices import load_prices
-    from signalfree.launch.study.design import Setup
+    from signalfree.launch.study import rederive
 
     out = first["root"] / "out"
     data = json.loads((out / "study.json").read_text())
     table = claims_table((out / "report.md").read_text())
-    s = data["setup"]
-    setup = Setup(base=Params(), seeds=tuple(s["seeds"]), n=s["n"], rate=s["rate"],
-                  grids=s["grids"], prices=tuple(load_prices(None)), panels=tuple(s["panels"]),
-                  prices_path=s["prices"], quick=s["quick"])
+    assert rederive.differences(out) == []
+    setup = rederive.setup_of(data)
+    assert setup.base == Params() and setup.quick
     rows = json.loads(json.dumps(claims.claim_rows(setup, data["tradeoff"], data["prices"],
                                                    data["stats"]), allow_nan=True))
     for again, stored, line in zip(rows, data["claims"], table[2:], strict=True):

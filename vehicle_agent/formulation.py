@@ -45,7 +45,8 @@ import cvxpy as cp
 import numpy as np
 
 from signalfree.common.fits import velocity_upper_fit
-from signalfree.common.models import energy_step_coefficients, shev_a_soc_per_j
+from signalfree.common.models import (energy_step_coefficients, shev_a_soc_per_j,
+                                      shev_charge_rate_per_j)
 from signalfree.common.params import Params
 
 KJ = 1e3  # J per kJ
@@ -175,10 +176,28 @@ class MpcFormulation:
             if w.soc_terminal > 0:
                 # SOC(end) ≥ SOC_0 as an exact penalty on its one-sided violation: the row of
                 # the exit (or the horizon's end) gets SOC_0 − SOC(k) in soc_term_lo, every
-                # other row a value it never binds
+                # other row a value it never binds (docs/models.md §8). Two things the W4
+                # form's SOC leaves out, each measured to leave trips short of SOC_0:
+                # - the kinetic energy above the exit's counts as charge: a horizon that ends
+                #   short of the exit could otherwise meet the row by planning to brake to rest
+                #   on its last steps and regenerate, which the exit's v̄ never lets happen;
+                # - charge is counted at the rate the pack takes at its charging limit (eq. 13,
+                #   8 % below the fit's): the approach to the exit regenerates at that limit,
+                #   with no SS power left to make up the fit's optimism by engine charging.
+                #   Each step's SOC change is then a_SOC e − δ max(0, −e) for its SS energy e
+                #   (δ = |a_SOC| − |a_ch|), concave in e, so the row stays convex; the charge
+                #   stored per step is a variable between max(0, −e) and the charging limit.
+                a_ch_kj = shev_charge_rate_per_j(params) * KJ  # SOC per kJ stored (< 0)
+                delta_kj = abs(a_soc_kj) - abs(a_ch_kj)
+                self.soc_charge = cp.Variable(N, name="soc_charge")  # [kJ] stored per step
+                cons += [self.soc_charge >= 0, self.soc_charge >= -ds * F2,
+                         self.soc_charge <= -sh.ss_power_min_w / KJ * ds * zp]
+                e_exit_kj = 0.5 * body.mass_kg * road.v_exit_mps ** 2 / KJ
+                kinetic_soc = abs(a_ch_kj) * (self.E - e_exit_kj)
                 self.soc_term_lo = P(N, name="soc_term_lo")
                 self.soc_term_slack = cp.Variable(name="soc_term_slack")
-                cons += [soc_rel + self.soc_term_slack >= self.soc_term_lo,
+                cons += [soc_rel - delta_kj * cp.cumsum(self.soc_charge) + kinetic_soc
+                         + self.soc_term_slack >= self.soc_term_lo,
                          self.soc_term_slack >= 0]
                 energy_cost = energy_cost + w.soc_terminal * self.soc_term_slack
         elif vtype == "cv":

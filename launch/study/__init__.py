@@ -19,7 +19,7 @@ workers (default min(2, cores)), one BLAS thread each.
 
 Use::
 
-    signalfree study report -o study-report              # the full study (~16 min, 2 idle cores)
+    signalfree study report -o study-report              # the full study (~20 min, 2 free cores)
     signalfree study tradeoff --quick -o /tmp/q --jobs 1 # the whole path in seconds
     signalfree study prices --prices my_prices.csv
 
@@ -39,6 +39,8 @@ The modules, in the order the data flows:
 - ``sensitivity``: the gap claims over a_max and t_δ (short W1 grid, three seeds);
 - ``figures``: the two figures;
 - ``report``: the stdout tables and ``report.md``;
+- ``rederive``: the claims table of a written report re-derived from its ``study.json`` (the
+  test that every number of it comes from the commit's code);
 - ``cli``: the arguments and the command (``add_arguments`` and ``command``, re-exported here
   for ``launch/cli.py``).
 

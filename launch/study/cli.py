@@ -15,6 +15,7 @@ Use::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -149,7 +150,10 @@ def command(args: argparse.Namespace) -> int:
     results: dict[str, Any] = {"setup": {
         "seeds": list(setup.seeds), "n": setup.n, "rate": setup.rate,
         "grids": {f: list(g) for f, g in setup.grids.items()}, "panels": list(setup.panels),
-        "prices": setup.prices_path, "software_version": __version__, "quick": setup.quick},
+        "prices": setup.prices_path, "software_version": __version__, "quick": setup.quick,
+        # what rederive.setup_of rebuilds the Setup from (the claims table is re-derived)
+        "params": setup.base.to_dict(),
+        "price_series": [dataclasses.asdict(p) for p in setup.prices]},
         "tradeoff": trade, "stats": stats}
     out.mkdir(parents=True, exist_ok=True)
     if args.what in ("tradeoff", "report"):

@@ -31,6 +31,17 @@ from signalfree.launch.study.design import (CLAIM_TIME_S, FLEET_LABELS, FLEETS, 
                                             Setup)
 
 
+CLAIM_COLUMNS = ("claim", "paper", "measured", "verdict", "note")
+CLAIMS_HEADER = "| Claim | Paper | Measured here | Verdict | Note |"
+
+
+def claims_table(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The claims table of ``report.md``, its header and rule included, from
+    ``claims.claim_rows`` (``rederive.py`` re-derives it from ``study.json`` with this)."""
+    return [CLAIMS_HEADER, "|---|---|---|---|---|"] + [
+        "| " + " | ".join(_md_escape(r[k]) for k in CLAIM_COLUMNS) + " |" for r in rows]
+
+
 def format_tradeoff(trade: Mapping[str, Any]) -> str:
     lines = ["trade-off (mean over all CAVs of all seeds):",
              "  fleet    W1  CZ / travel [s]  " + "  ".join(
@@ -116,7 +127,9 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         "`launch/analysis/cost.py` defaults (`docs/costs.md`).",
         f"- Runs: {stats['runs']} ({store.cached} read from the cache, {store.computed} computed "
         f"now); {stats['cav_steps']} CAV-steps, {stats['cpu_ms_per_cav_step']:.1f} ms of CPU per "
-        "CAV-step (measured in the runs themselves)."
+        f"CAV-step, {stats['cpu_s'] / 60:.1f} min of CPU in all (measured in the runs "
+        "themselves, whenever each was computed; worker start-up not included): about "
+        f"{stats['cpu_s'] / 120:.0f} min of wall time on 2 free cores."
         + ("" if elapsed is None else
            f" This report took {elapsed['wall_s'] / 60:.1f} min of wall time with "
            f"--jobs {elapsed['jobs']} on {elapsed['cpu_count']} cores ({elapsed['platform']}; "
@@ -148,12 +161,8 @@ def write_report(setup: Setup, store: RunStore, trade: Mapping[str, Any],
         "same reading on each seed's own curves); where no W1 reaches that time, at the "
         "nearest time both fleets reach, and the row says so.",
         "",
-        "| Claim | Paper | Measured here | Verdict | Note |",
-        "|---|---|---|---|---|",
     ]
-    for r in rows:
-        lines.append("| " + " | ".join(_md_escape(r[k]) for k in
-                                        ("claim", "paper", "measured", "verdict", "note")) + " |")
+    lines += claims_table(rows)
     lines += ["", "## The 12 s operating point (Fig. 4)", "",
               "| Fleet | W1 | Control-zone time (paper's) | Entry delay | Travel time (ours) | "
               "How W1 was found |", "|---|---|---|---|---|---|"]
