@@ -111,6 +111,10 @@ class Sampler:
     # the launcher's threads: {tid: (name, CPU [s])}, latest seen (the router's Zenoh threads
     # and the launcher's Python threads; a thread's CPU is lost only after its last sample)
     threads: dict[int, tuple[str, float]] = field(default_factory=dict)
+    # the profile: every second, (wall [s], frontier [s sim], CAVs served, {pid: CPU [s]})
+    # of every process of the run, mapped to a process kind once the run's reports name them
+    cpu_samples: list[tuple[float, float | None, int, dict[int, float]]] = field(
+        default_factory=list)
 
     def observe(self, supervisor) -> None:
         self.supervisor = supervisor
@@ -126,6 +130,9 @@ class Sampler:
             sim_t = sup.frontier_s() if sup is not None else None
             live = sup.live if sup is not None else 0
             self.samples.append((time.monotonic() - t0, sim_t, total, live))
+            served = getattr(sup, "served", 0) if sup is not None else 0
+            self.cpu_samples.append((time.monotonic() - t0, sim_t, served,
+                                     {p: cpu_s(p) for p in pids}))
             self.threads.update(thread_cpu_s(self.root))
             self.own_cpu_s = time.thread_time()
             self.stop.wait(PSS_SAMPLE_S)
@@ -185,6 +192,7 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         role = r["name"] if r["name"] in ("coordinator", "recorder") else "agents"
         cpu_roles[role] += r["cpu_s"]
     stats = summary.get("_stats") or {}
+    profile = cpu_profile(sampler.cpu_samples, node_reports, params.road.exit_step + 1)
     cpu_total = cpu_nodes + cpu_launcher + cpu_forkserver
     steps = n * (params.road.exit_step + 1)
     pss = [s[2] for s in sampler.samples] or [0]
@@ -204,8 +212,91 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         "pss_peak_mb": max(pss) / 1024, "pss_final_mb": pss[-1] / 1024,
         "log_mb": log_bytes / 1e6, "live_agents_peak": agents.get("live_peak"),
         "live_agents_mean": agents.get("live_mean"), "traffic": summary.get("traffic"),
-        "samples": sampler.samples,
+        "samples": sampler.samples, "profile": profile,
     }
+
+
+PROFILE_SLICES = 10
+
+
+def cpu_profile(cpu_samples, node_reports, steps_per_cav: int,
+                slices: int = PROFILE_SLICES) -> list[dict]:
+    """CPU per CAV-step [ms] by process kind in ``slices`` consecutive stretches of the run,
+    each holding an equal share of the CAVs served (exit plans seen): how each kind's cost
+    evolves over the run (a coordinator whose books or Zenoh entities grow shows a rising
+    figure). A process's CPU after its last sample (an agent that ended between two samples)
+    is taken from its exit report and counted in the slice after that sample."""
+    if len(cpu_samples) < 2:
+        return []
+    kind = {}
+    final = {}
+    for r in node_reports:
+        kind[r["pid"]] = r["name"] if r["name"] in ("coordinator", "recorder") else "agents"
+        final[r["pid"]] = r["cpu_s"]
+    launcher = os.getpid()
+    served_end = cpu_samples[-1][2] or 1
+    bounds = [served_end * (i + 1) / slices for i in range(slices)]
+
+    def slice_of(served: int) -> int:
+        for i, b in enumerate(bounds):
+            if served <= b:
+                return i
+        return slices - 1
+
+    rows = [{"kinds": {}, "served": 0, "wall_s": 0.0, "frontier_s": None}
+            for _ in range(slices)]
+    last: dict[int, float] = {}
+    last_seen: dict[int, int] = {}
+    prev = cpu_samples[0]
+    for pid, c in prev[3].items():
+        last[pid] = c
+    for idx, sample in enumerate(cpu_samples[1:], start=1):
+        wall, frontier, served, cpus = sample
+        i = slice_of(served)
+        row = rows[i]
+        row["served"] += served - prev[2]
+        row["wall_s"] += wall - prev[0]
+        row["frontier_s"] = frontier if frontier is not None else row["frontier_s"]
+        for pid, c in cpus.items():
+            if c <= 0.0:  # gone between the listing and the read
+                continue
+            k = kind.get(pid, "launcher" if pid == launcher else "forkserver")
+            row["kinds"][k] = row["kinds"].get(k, 0.0) + c - last.get(pid, 0.0)
+            last[pid] = c
+            last_seen[pid] = idx
+        prev = sample
+    for pid, total in final.items():  # CPU after a process's last sample
+        if pid in last:
+            idx = min(last_seen[pid] + 1, len(cpu_samples) - 1)
+            row = rows[slice_of(cpu_samples[idx][2])]
+            row["kinds"][kind[pid]] = row["kinds"].get(kind[pid], 0.0) + total - last[pid]
+    out = []
+    for row in rows:
+        steps = row["served"] * steps_per_cav
+        out.append({"served": row["served"], "wall_s": row["wall_s"],
+                    "frontier_s": row["frontier_s"], "cpu_s": dict(row["kinds"]),
+                    "ms_per_cav_step": {k: 1e3 * v / steps for k, v in row["kinds"].items()}
+                    if steps else {}})
+    return out
+
+
+def print_profile(result: dict) -> None:
+    """The profile of one case (:func:`cpu_profile`): CPU per CAV-step [ms] by kind in each
+    tenth of the CAVs served, with the wall time and the sim time then being served."""
+    rows = result.get("profile") or []
+    kinds = ["agents", "coordinator", "recorder", "launcher", "forkserver"]
+    print(f"{result['case']}: CPU per CAV-step [ms] by process kind over the run "
+          f"(launcher = the router's and the launcher's threads)")
+    head = (f"{'slice':>5} {'sim t':>7} {'served':>6} {'wall s':>7} "
+            + " ".join(f"{k[:8]:>8}" for k in kinds) + f" {'total':>7}")
+    print(head)
+    print("-" * len(head))
+    for i, row in enumerate(rows):
+        ms = row["ms_per_cav_step"]
+        front = f"{row['frontier_s']:.0f}" if row["frontier_s"] is not None else "-"
+        print(f"{i + 1:>5} {front:>7} {row['served']:>6} {row['wall_s']:>7.1f} "
+              + " ".join(f"{ms.get(k, 0.0):>8.2f}" for k in kinds)
+              + f" {sum(ms.values()):>7.2f}")
 
 
 def window_mean_mb(samples, lo_s: float, hi_s: float) -> float | None:
@@ -289,6 +380,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--windows", action="store_true",
                     help="the flat-memory check for every case, not only the long ones")
+    ap.add_argument("--profile", action="store_true",
+                    help="also print each case's CPU per CAV-step by process kind in each "
+                         "tenth of the run (how the coordinator's cost evolves)")
     ap.add_argument("--json", type=Path, help="also write every result (and PSS samples)")
     ap.add_argument("--keep-logs", type=Path, help="keep the logs in this folder")
     ap.add_argument("--baseline-python", metavar="PYTHON",
@@ -320,6 +414,10 @@ def main() -> None:
     print_table(results)
     print()
     print_breakdown(results)
+    if args.profile:
+        for r in results:
+            print()
+            print_profile(r)
     for r in results:
         if r.get("cpu_compact_s") is not None:
             print(f"{r['case']}: log {r['log_recorded_mb']:.1f} MB as recorded, "

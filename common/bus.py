@@ -70,6 +70,11 @@ class Bus(Protocol):
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
+    def release(self, key: str) -> None:
+        """Done publishing on ``key`` for now: what the bus holds for it (a Zenoh publisher
+        and its cache) may go. A later ``publish`` on ``key`` works as before."""
+        ...
+
     def subscribe(self, key_expr: str, handler: Handler,
                   on_oversized: SizeHandler | None = None,
                   on_limited: KeyHandler | None = None) -> Handle:
@@ -214,6 +219,9 @@ class InMemoryBus:
             else:
                 handler(key, bytes(payload))
 
+    def release(self, key: str) -> None:
+        """Nothing to let go: this bus holds no publishers (a key's numbering goes on)."""
+
     def subscribe(self, key_expr: str, handler: Handler,
                   on_oversized: SizeHandler | None = None,
                   on_limited: KeyHandler | None = None) -> Handle:
@@ -309,6 +317,9 @@ class NodeBus:
         if not self._access.may_publish(self.name, key):
             return self._bus._deny(self.name, key)
         self._bus.publish(key, payload)
+
+    def release(self, key: str) -> None:
+        self._bus.release(key)
 
     def subscribe(self, key_expr: str, handler: Handler,
                   on_oversized: SizeHandler | None = None,

@@ -283,6 +283,9 @@ class ChannelBus:
     def publish(self, key: str, payload: bytes) -> None:
         self.inner.publish(key, payload)
 
+    def release(self, key: str) -> None:
+        self.inner.release(key)
+
     def subscribe(self, key_expr: str, handler: Handler,
                   on_oversized: SizeHandler | None = None,
                   on_limited: KeyHandler | None = None) -> Handle:

@@ -33,7 +33,8 @@ Semantics, beyond the protocol in ``bus.py``:
   be recovered is counted in ``missed`` (by key) and told to a subscriber's ``on_miss``.
   :func:`recovery_for` sizes the cache from the road (at least ``HISTORY_S`` of sim time of
   messages per publisher). At most ``max_publishers`` publishers are kept: the least recently
-  used one is undeclared (its cache goes with it), so hour-long runs stay bounded.
+  used one is undeclared (its cache goes with it), so hour-long runs stay bounded;
+  ``release(key)`` undeclares one at once (the coordinator's, for CAVs long gone).
   ``SIGNALFREE_ZENOH_RECOVERY=off`` in the environment (read when a bus opens) gives plain
   publishers and subscribers instead: the benchmark baseline (``docs/run.md``, *Recovery*).
 - ``subscribe_sequenced`` hands the handler each message's sequence number from its
@@ -282,6 +283,18 @@ class ZenohBus:
                 log.debug("publish raced with close, dropped: %s", key)
                 return
             raise SignalfreeError(f"zenoh publish on {key} failed: {exc}") from exc
+
+    def release(self, key: str) -> None:
+        """Undeclare the publisher of ``key``, if there is one (its cache goes with it: a
+        late joiner no longer gets its history). ``publish`` declares a new one if needed."""
+        with self._lock:
+            pub = self._publishers.pop(key, None)
+        if pub is None:
+            return
+        try:
+            pub.undeclare()
+        except zenoh.ZError as exc:  # already gone with its session
+            log.debug("undeclare publisher: %s", exc)
 
     def subscribe(self, key_expr: str, handler: Handler,
                   on_oversized: SizeHandler | None = None,

@@ -80,6 +80,11 @@ _LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 REBUILD_TIMEOUT_S = 5.0  # [s wall] a restarted coordinator waits this long for the rejoins
 MAX_EARLY_PLANS = 1000  # plans of one CAV kept while its rejoin is awaited
+# The relay and assignment publishers of a CAV that has left (or vanished) are released
+# (Bus.release) once this many more CAVs have left after it: until then their caches still
+# serve a restarted recorder's history query; after, an hour of traffic does not leave the
+# bus with a publisher per CAV ever seen (each costs the session and the router work)
+KEEP_DEPARTED = 32
 
 
 class PendingCall(Protocol):
@@ -184,7 +189,9 @@ class Coordinator:
         self._emit_drops = emit_drop_events
         self._tally = DropTally(drop_interval_s, clock)
         self._lock = threading.Lock()
-        self._outbox: deque[tuple[str, bytes]] = deque()
+        # (key, payload) to publish, or (key, None): release the key's publisher (Bus.release)
+        self._outbox: deque[tuple[str, bytes | None]] = deque()
+        self._departed: deque[str] = deque()  # CAVs gone, publishers not released yet
         self._draining = False
         self._handles: list[Handle] = []
         self._token: Handle | None = None
@@ -293,7 +300,8 @@ class Coordinator:
         liveliness and vanish-timer tables): bounded by the live CAVs plus a constant."""
         with self._lock:
             return {**self._book.held(), "alive": len(self._alive),
-                    "timers": len(self._timers), "gone_at": len(self._gone_at)}
+                    "timers": len(self._timers), "gone_at": len(self._gone_at),
+                    "departed": len(self._departed)}
 
     def waiting_for(self) -> tuple[str, ...]:
         """Roster CAVs not yet announced that hold back the next assignment."""
@@ -429,6 +437,7 @@ class Coordinator:
                     timer.cancel()
                 self._event(EventMessage(event=EventName.LEFT, vid=plan.vid, t=plan.t,
                                          source=SOURCE, detail={"k": plan.k}))
+                self._departs(plan.vid)
 
     def _on_rejoin(self, key: str, payload: bytes) -> None:
         msg = self._decode(key, payload, RejoinMessage)
@@ -608,6 +617,7 @@ class Coordinator:
                 for target, pred in decision.inherited:  # its predecessors' sets, history first
                     for payload in self._book.history(pred):
                         self._relay(target, payload)
+                self._departs(vid)
             else:
                 released = self._book.vanished_unannounced(vid)
                 if released is not None:
@@ -670,6 +680,16 @@ class Coordinator:
     def _publish(self, key: str, payload: bytes) -> None:
         self._outbox.append((key, payload))
 
+    def _departs(self, vid: str) -> None:
+        """``vid`` has left or vanished: release the publishers of the CAV that left
+        ``KEEP_DEPARTED`` departures before it (in the outbox, after what is published to
+        them before now)."""
+        self._departed.append(vid)
+        while len(self._departed) > KEEP_DEPARTED:
+            old = self._departed.popleft()
+            self._outbox.append((self.keys.relay(old), None))
+            self._outbox.append((self.keys.assign(old), None))
+
     # -- outside the lock ---------------------------------------------------------------
     def _flush(self) -> None:
         """Publish the outbox in FIFO order, unless another call is already doing it."""
@@ -685,7 +705,12 @@ class Coordinator:
                         return
                     key, payload = self._outbox.popleft()
                 try:
-                    self._bus.publish(key, payload)
+                    if payload is None:
+                        release = getattr(self._bus, "release", None)  # test fakes lack it
+                        if release is not None:
+                            release(key)
+                    else:
+                        self._bus.publish(key, payload)
                 except Exception:
                     log.exception("publish on %s failed", key)
                     with self._lock:

@@ -465,6 +465,10 @@ def main(config: RunConfig) -> tuple[dict, int]:
                                 "signalfree.vehicle_agent.prewarm",
                                 "signalfree.vehicle_agent.agent", "signalfree.common.zenoh_bus",
                                 "signalfree.coordinator.node", "signalfree.launch.recorder",
+                                # this module: it holds the process targets, so each child
+                                # unpickles its target without importing (and, with
+                                # PYTHONDONTWRITEBYTECODE, compiling) it again
+                                "signalfree.launch.run",
                                 "signalfree.launch.gc_freeze"])
     from multiprocessing import forkserver
 

@@ -598,6 +598,8 @@ def test_state_stays_bounded_over_many_cavs(bus) -> None:
     n, window = 400, 6
     dirs = [rng.choice("NESW") for _ in range(n)]
     roster = [(f"c{i:03d}", float(i)) for i in range(n)]
+    released: list[str] = []
+    bus.release = released.append  # what the coordinator lets go of (Bus.release)
     coordinator, tap = start(bus, roster=roster)
     live: list[Agent] = []
     peak: dict[str, int] = {}
@@ -627,6 +629,12 @@ def test_state_stays_bounded_over_many_cavs(bus) -> None:
     assert peak["alive"] <= window + 1 and peak["timers"] == 0, peak
     assert peak["history"] <= 3 * bound and peak["dependents"] <= 3 * bound, peak
     assert peak["gone"] <= ex.GONE_WINDOW, peak
+    assert peak["departed"] <= node.KEEP_DEPARTED, peak
+    # the relay and assignment publishers of every CAV but the last KEEP_DEPARTED that left
+    # are released, in the order they left, and never those of a CAV still live
+    gone = [v for v, _ in roster[:n - window]]
+    assert released == [key for v in gone[:len(gone) - node.KEEP_DEPARTED]
+                        for key in (KEYS.relay(v), KEYS.assign(v))]
     assert coordinator.counters.dropped == {}
     # a late plan from a forgotten CAV is still dropped for what it is
     j = n - 3 * window

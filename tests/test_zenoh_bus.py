@@ -219,6 +219,21 @@ def test_wildcard_everything_and_own_session_delivery(pair) -> None:
     assert local.items == [(KEYS.event(), b"e1")]
 
 
+def test_a_released_key_loses_its_publisher_and_publishes_again(pair) -> None:
+    a, b = pair
+    inbox = Inbox()
+    subscribe_ready(b, a, KEYS.relay("v9"), inbox, KEYS.alive("sub-release"))
+    a.publish(KEYS.relay("v9"), b"before")
+    assert KEYS.relay("v9") in a._publishers
+    a.release(KEYS.relay("v9"))
+    a.release(KEYS.relay("v9"))  # nothing left: a no-op
+    a.release(KEYS.relay("never-published"))
+    assert KEYS.relay("v9") not in a._publishers
+    a.publish(KEYS.relay("v9"), b"after")  # a new publisher
+    assert inbox.wait(2)
+    assert [p for _, p in inbox.items] == [b"before", b"after"]
+
+
 def test_a_raising_handler_keeps_its_subscription(pair) -> None:
     a, b = pair
     inbox = Inbox()
