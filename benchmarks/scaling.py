@@ -188,9 +188,13 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         del os.environ[CPU_REPORT_ENV]
     cpu_nodes = sum(r["cpu_s"] for r in node_reports)
     cpu_roles = {"agents": 0.0, "coordinator": 0.0, "recorder": 0.0}
+    role_threads: dict[str, dict[str, float]] = {}  # role -> thread name -> CPU [s]
     for r in node_reports:
         role = r["name"] if r["name"] in ("coordinator", "recorder") else "agents"
         cpu_roles[role] += r["cpu_s"]
+        threads = role_threads.setdefault(role, {})
+        for name, cpu in (r.get("threads") or {}).items():
+            threads[name] = threads.get(name, 0.0) + cpu
     stats = summary.get("_stats") or {}
     profile = cpu_profile(sampler.cpu_samples, node_reports, params.road.exit_step + 1)
     cpu_total = cpu_nodes + cpu_launcher + cpu_forkserver
@@ -212,7 +216,7 @@ def run_case(label: str, *, vehicles: int | None, duration_s: float | None, rate
         "pss_peak_mb": max(pss) / 1024, "pss_final_mb": pss[-1] / 1024,
         "log_mb": log_bytes / 1e6, "live_agents_peak": agents.get("live_peak"),
         "live_agents_mean": agents.get("live_mean"), "traffic": summary.get("traffic"),
-        "samples": sampler.samples, "profile": profile,
+        "samples": sampler.samples, "profile": profile, "cpu_role_threads_s": role_threads,
     }
 
 
@@ -283,6 +287,11 @@ def cpu_profile(cpu_samples, node_reports, steps_per_cav: int,
 def print_profile(result: dict) -> None:
     """The profile of one case (:func:`cpu_profile`): CPU per CAV-step [ms] by kind in each
     tenth of the CAVs served, with the wall time and the sim time then being served."""
+    per = 1e3 / result["cav_steps"]
+    for role, threads in sorted((result.get("cpu_role_threads_s") or {}).items()):
+        top = sorted(threads.items(), key=lambda kv: -kv[1])[:6]
+        print(f"{result['case']}: {role} by thread [ms per CAV-step]: "
+              + ", ".join(f"{name} {cpu * per:.2f}" for name, cpu in top))
     rows = result.get("profile") or []
     kinds = ["agents", "coordinator", "recorder", "launcher", "forkserver"]
     print(f"{result['case']}: CPU per CAV-step [ms] by process kind over the run "

@@ -97,7 +97,8 @@ class AgentSupervisor:
         self.served = 0  # exit plans seen
         self.first_admit_s: float | None = None
         self.last_exit_t_s: float | None = None
-        self._poked = False
+        # something the loop has not looked at yet: a CAV left, or poke(); wait() clears it
+        self._news = False
         self._peak = 0
         self._area = 0.0  # ∫ live processes d(wall time)
         self._t0 = self._mono()
@@ -115,6 +116,7 @@ class AgentSupervisor:
                 self.served += 1
                 self.last_exit_t_s = stamp.t if self.last_exit_t_s is None \
                     else max(self.last_exit_t_s, stamp.t)
+                self._news = True
                 self._changed.notify_all()
             else:
                 self._sim_t[stamp.vid] = stamp.t
@@ -123,18 +125,19 @@ class AgentSupervisor:
                     self._changed.notify_all()
 
     def wait(self, timeout_s: float) -> None:
-        """Block until a start may be due, a CAV has left or :meth:`poke` was called, or
-        ``timeout_s`` [s wall]."""
+        """Block until a start may be due, a CAV has left or :meth:`poke` was called since
+        the last call, or ``timeout_s`` [s wall]. A CAV that left before the last call and
+        whose process has not ended yet does not end the wait (the loop would spin through
+        its ``exit_linger_s``): :meth:`wake_in_s` bounds the wait for it."""
         with self._changed:
-            if not self._left and not self._poked \
-                    and not (self._pending and self._due(self._pending[0][1])):
+            if not self._news and not (self._pending and self._due(self._pending[0][1])):
                 self._changed.wait(timeout_s)
-            self._poked = False
+            self._news = False
 
     def poke(self) -> None:
         """Wake :meth:`wait` now (a node's token went: the launcher's loop looks at it)."""
         with self._changed:
-            self._poked = True
+            self._news = True
             self._changed.notify_all()
 
     # -- from the launcher's loop ---------------------------------------------------------

@@ -110,3 +110,48 @@ def test_realtime_start_follows_the_wall_clock() -> None:
 def test_a_negative_lead_is_a_config_error() -> None:
     with pytest.raises(ConfigError):
         AgentSupervisor([], Launcher().start, lead_s=-1.0)
+
+
+class CountingCondition:
+    """Stands in for the supervisor's condition: counts the waits that would block."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.waits: list[float] = []
+
+    def __enter__(self):
+        return self.inner.__enter__()
+
+    def __exit__(self, *exc) -> None:
+        self.inner.__exit__(*exc)
+
+    def wait(self, timeout: float) -> bool:
+        self.waits.append(timeout)
+        return False
+
+    def notify_all(self) -> None:
+        self.inner.notify_all()
+
+
+def test_a_cav_that_left_ends_one_wait_not_every_wait_until_it_is_reaped() -> None:
+    """While a CAV's process outlives its exit plan (its exit linger), the launcher's loop
+    waits for the reap poll instead of spinning: only news (an exit, a poke) ends a wait."""
+    launcher = Launcher()
+    sup = AgentSupervisor([("a", 0.0)], launcher.start, lead_s=1.0)
+    cond = CountingCondition(sup._changed)
+    sup._changed = cond
+    assert sup.start_due() == ["a"]
+    sup.observe(plan("a", 0, 0.0))
+    sup.wait(0.5)
+    assert cond.waits == [0.5]  # nothing new: it waits
+    sup.observe(plan("a", 1, 1.0, exit=True))
+    sup.wait(0.5)
+    assert cond.waits == [0.5]  # the exit is news: at once
+    assert sup.reap() == [] and sup.wake_in_s() > 0  # still lingering
+    sup.wait(sup.wake_in_s())
+    assert cond.waits == [0.5, sup.wake_in_s()]  # not news any more: it waits
+    sup.poke()
+    sup.wait(0.5)
+    assert len(cond.waits) == 2  # a poke is news
+    launcher.procs["a"].exitcode = 0
+    assert sup.reap() == ["a"] and sup.finished
