@@ -21,8 +21,18 @@ case: the mean over arrival minutes 50-60 within 10 % of the mean over minutes 1
 peak under 1 GB (printed for every case that lasts over an hour of arrivals, or with
 ``--windows``).
 
-Run: ``python benchmarks/scaling.py [--cases 20,100,500,3600s] [--rate 700] [--json OUT]``
-(a case ``Ns`` is a ``--duration`` of N sim seconds). The one-hour case takes minutes.
+``--profile`` also prints, per case, each role's CPU by thread (from the nodes' exit reports:
+Zenoh's ``rx``/``tx``/``net``/``app`` threads and the main thread; the Python threads that run
+the bus callbacks end with the session and are missing there) and the CPU per CAV-step of each
+process kind (agents, coordinator, recorder, launcher: its Python threads and the router's,
+fork server) in each tenth of the CAVs served, from ``/proc`` read every second: how each
+kind's cost evolves over the run (a coordinator whose books or Zenoh entities grow shows a
+rising figure). ``--baseline-python`` runs every case with another checkout's interpreter
+too, for a before/after in one run.
+
+Run: ``python benchmarks/scaling.py [--cases 20,100,500,3600s] [--rate 700] [--profile]
+[--json OUT]`` (a case ``Ns`` is a ``--duration`` of N sim seconds). The one-hour case takes
+many minutes (40 on this machine).
 """
 
 from __future__ import annotations
