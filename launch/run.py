@@ -657,7 +657,10 @@ def main(config: RunConfig) -> tuple[dict, int]:
             router_lost = node_faults is not None and node_faults.failure is not None
             for name, p in procs.items():
                 if p.is_alive() and name != "recorder":
-                    p.kill() if router_lost else p.terminate()
+                    if router_lost:
+                        p.kill()
+                    else:
+                        p.terminate()
             for p in procs.values():
                 p.join(10.0)
                 if p.is_alive():
