@@ -165,6 +165,9 @@ class AgentSupervisor:
                 if self.first_admit_s is None:
                     self.first_admit_s = t_admit
                 self._peak = max(self._peak, len(self._procs))
+            # at --log-level info, the line a watcher of the run can wait for (the first one
+            # also says the recorder and the coordinator are up: they are started before)
+            log.info("%s: agent process %s started", vid, getattr(proc, "pid", None))
             started.append(vid)
         return started
 

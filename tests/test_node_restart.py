@@ -12,7 +12,6 @@ import select
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 from signalfree.common.params import Params
@@ -97,15 +96,18 @@ def test_a_router_crashed_for_good_ends_the_run_with_exit_code_3(tmp_path):
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG, /proc")
 def test_a_killed_launcher_leaves_no_process_of_its_run(tmp_path):
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "signalfree.launch.cli", "run", "--vehicles", str(N),
-         "--realtime", "1", "--out", str(tmp_path / "o.mcap"), "--no-progress"],
-        start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        [sys.executable, "-m", "signalfree.launch.cli", "--log-level", "info", "run",
+         "--vehicles", str(N), "--realtime", "1", "--out", str(tmp_path / "o.mcap"),
+         "--no-progress"],
+        start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        # the event: the fork server, the recorder, the coordinator and agents are up
-        cap = time.monotonic() + 120
-        while len(descendants(launcher.pid)) < 5 and time.monotonic() < cap:
-            assert launcher.poll() is None, "the run ended before it could be killed"
-            time.sleep(0.05)
+        # the event: the first agent's start, logged once the fork server, the recorder and
+        # the coordinator are up (the resource tracker too): five processes at least
+        for line in launcher.stderr:
+            if "agent process" in line and "started" in line:
+                break
+        else:
+            raise AssertionError("the run ended before its first agent started")
         nodes = descendants(launcher.pid)
         assert len(nodes) >= 5
         # the events: each node's exit, seen on its pidfd (readable once the process ends);
@@ -132,3 +134,4 @@ def test_a_killed_launcher_leaves_no_process_of_its_run(tmp_path):
     finally:
         if launcher.poll() is None:
             os.killpg(launcher.pid, signal.SIGKILL)
+        launcher.stderr.close()
