@@ -706,9 +706,7 @@ class Coordinator:
                     key, payload = self._outbox.popleft()
                 try:
                     if payload is None:
-                        release = getattr(self._bus, "release", None)  # test fakes lack it
-                        if release is not None:
-                            release(key)
+                        self._bus.release(key)
                     else:
                         self._bus.publish(key, payload)
                 except Exception:

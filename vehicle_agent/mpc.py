@@ -186,7 +186,7 @@ class LocalMpc:
         """As a newly built MPC of the same parameters, without building it again (~40–80 ms
         of cvxpy canonicalisation saved): the previous plan, the Clarabel solver and every
         parameter value are forgotten, so the next trip's plans are bit for bit those of a
-        new one (``tests/test_inprocess.py``)."""
+        new one (``tests/test_mpc_pool.py``)."""
         self.reset()
         self._reachable_exit = False
         if self.path is not None:
